@@ -1,0 +1,122 @@
+"""Direct chunk-file access for image arrays in a local Zarr v3 store.
+
+zarr-python spends about 0.5-1 ms of Python machinery per chunk; an image chunk costs
+0.1-0.3 ms to read and decode. For the frame arrays (one image per chunk, read in HOST chunks of
+dozens of images, written once per frame at ingest) that overhead dominates, so this module
+reads and writes those chunk files itself, exactly as the Zarr v3 spec lays them out:
+``<array>/c<sep><i0><sep>...<sep><ik>`` (default chunk-key encoding; hostpg writes frames with
+the "." separator, so a frame chunk is one file and needs no directories of its own), codecs
+``bytes`` followed by at most one of ``blosc`` / ``zstd``. Arrays with any other layout, or
+stores that are not a local directory, go through zarr itself (:func:`fast_path_supported`).
+The round trip against zarr is tested both ways.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import zarr
+from numcodecs import Blosc, Zstd
+
+# The frames codec: lz4 + bit shuffle decodes at ~1 GB/s and halves a frame's size or better.
+FRAMES_COMPRESSOR = zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle", typesize=1)
+# Flat chunk files: "/" would cost three mkdir calls per image at ingest.
+FRAMES_CHUNK_KEY_ENCODING = {"name": "default", "separator": "."}
+_BLOSC = Blosc(cname="lz4", clevel=5, shuffle=Blosc.BITSHUFFLE)
+_POOL = ThreadPoolExecutor(max_workers=max(2, min(8, os.cpu_count() or 2)),
+                           thread_name_prefix="hostpg-chunk-io")
+
+
+class ChunkLayout:
+    """Where and how one array's chunks live on disk; built from the array's own metadata."""
+
+    def __init__(self, array: zarr.Array, array_dir: Path) -> None:
+        meta = array.metadata
+        self.array_dir = array_dir
+        self.shape = tuple(array.shape)
+        self.chunks = tuple(array.chunks)
+        self.dtype = np.dtype(array.dtype)
+        self.fill_value = meta.fill_value
+        self.separator = meta.chunk_key_encoding.separator
+        names = [c.to_dict()["name"] for c in meta.codecs]
+        self.compressor = names[1] if len(names) == 2 else None
+
+    def path(self, index: Sequence[int]) -> Path:
+        return self.array_dir / ("c" + self.separator + self.separator.join(str(i) for i in index))
+
+    def decode(self, data: bytes) -> np.ndarray:
+        if self.compressor == "blosc":
+            data = _BLOSC.decode(data)
+        elif self.compressor == "zstd":
+            data = Zstd().decode(data)
+        return np.frombuffer(data, dtype=self.dtype).reshape(self.chunks)
+
+    def encode(self, chunk: np.ndarray) -> bytes:
+        raw = np.ascontiguousarray(chunk, dtype=self.dtype).tobytes()
+        if self.compressor == "blosc":
+            return _BLOSC.encode(raw)
+        if self.compressor == "zstd":
+            return Zstd(level=0).encode(raw)
+        return raw
+
+    def read(self, index: Sequence[int]) -> np.ndarray:
+        try:
+            data = self.path(index).read_bytes()
+        except FileNotFoundError:  # zarr does not write chunks equal to the fill value
+            return np.full(self.chunks, self.fill_value, dtype=self.dtype)
+        return self.decode(data)
+
+    def write(self, index: Sequence[int], chunk: np.ndarray) -> None:
+        path = self.path(index)
+        if self.separator == "/":
+            path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(self.encode(chunk))
+
+
+def fast_path_supported(array: zarr.Array) -> Path | None:
+    """The array's directory if its chunks can be handled here, else None (use zarr)."""
+    store = array.store
+    root = getattr(store, "root", None)
+    meta = array.metadata
+    if root is None or getattr(meta, "zarr_format", None) != 3:
+        return None
+    try:
+        names = [c.to_dict()["name"] for c in meta.codecs]
+        encoding = meta.chunk_key_encoding.to_dict()["name"]
+    except (AttributeError, KeyError):
+        return None
+    if encoding != "default" or names[0] != "bytes" or len(names) > 2:
+        return None
+    if len(names) == 2 and names[1] not in ("blosc", "zstd"):
+        return None
+    if tuple(array.chunks) != (1,) * (array.ndim - 3) + tuple(array.shape[-3:]):
+        return None  # only whole-image chunks are handled here
+    return Path(str(root)) / array.path
+
+
+# Below this many bytes per image, thread hand-off costs more than the decode it spreads.
+PARALLEL_MIN_BYTES = 256 * 1024
+
+
+def _map(layout: ChunkLayout, fn, items) -> list:
+    if layout.dtype.itemsize * int(np.prod(layout.chunks)) >= PARALLEL_MIN_BYTES:
+        return list(_POOL.map(fn, items))
+    return [fn(item) for item in items]
+
+
+def read_images(layout: ChunkLayout, leading: Sequence[Sequence[int]]) -> list[np.ndarray]:
+    """Read whole-image chunks at the given leading indices (e.g. [(view, frame), ...])."""
+    tail = (0,) * 3
+    return _map(layout, lambda idx: layout.read((*idx, *tail))[(0,) * len(idx)], leading)
+
+
+def write_images(layout: ChunkLayout, leading: Sequence[Sequence[int]], images: Sequence[np.ndarray]) -> None:
+    """Encode and write whole-image chunks (in parallel for large images: blosc releases the GIL)."""
+    tail = (0,) * 3
+    shape = layout.chunks
+    _map(layout, lambda pair: layout.write((*pair[0], *tail), pair[1].reshape(shape)),
+         list(zip(leading, images)))

@@ -1,0 +1,42 @@
+"""Shared fixtures: an isolated data root and small synthetic landing folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from storage.cameras import CameraRig
+from storage.settings import get_settings
+from tasks.landing import write_landing
+from tasks.synth.rig import ring_rig
+from tasks.synth.toy_scene import render_box_frames
+
+
+@pytest.fixture
+def home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """HOSTPG_HOME pointing at a fresh folder; settings read from it."""
+    root = tmp_path / "home"
+    monkeypatch.setenv("HOSTPG_HOME", str(root))
+    monkeypatch.delenv("HOSTPG_CONFIG", raising=False)
+    monkeypatch.chdir(tmp_path)
+    return root
+
+
+@pytest.fixture
+def settings(home: Path):
+    return get_settings()
+
+
+def small_rig(n_views: int = 4, size: tuple[int, int] = (64, 48)) -> CameraRig:
+    return ring_rig(n_views, size=size)
+
+
+def make_landing(folder: Path, n_views: int = 4, n_frames: int = 6, size: tuple[int, int] = (64, 48),
+                 media: str = "frames", calibration: str = "hostpg-json") -> tuple[Path, CameraRig, np.ndarray]:
+    """Write a landing folder of the tumbling-box scene; returns (folder, rig, frames [F, V, H, W, 3])."""
+    rig = small_rig(n_views, size)
+    frames = np.stack(list(render_box_frames(rig, n_frames)))
+    write_landing(folder, rig, iter(frames), fps=30.0, media=media, calibration=calibration)
+    return folder, rig, frames

@@ -1,0 +1,68 @@
+"""The hostpg command line, as a user runs it."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from flows.cli import app
+
+from conftest import make_landing
+
+runner = CliRunner()
+COMMANDS = ["config", "ingest", "info", "ls", "compact", "demo"]
+
+
+def test_console_script_help_lists_every_command() -> None:
+    exe = Path(sys.executable).with_name("hostpg")
+    out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, check=True).stdout
+    for command in COMMANDS:
+        assert command in out
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help(command: str) -> None:
+    result = runner.invoke(app, [command, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage" in result.output
+
+
+def test_config_prints_effective_settings(home: Path) -> None:
+    result = runner.invoke(app, ["config", "--json"], env={"HOSTPG_DEVICE": "cpu"})
+    assert result.exit_code == 0, result.output
+    shown = json.loads(result.output)
+    assert shown["home"] == str(home.resolve()) and shown["device"] == "cpu"
+    assert shown["prefect_api_url"] == "(ephemeral)"
+
+
+def test_ingest_info_and_ls(home: Path, tmp_path: Path) -> None:
+    folder, _, _ = make_landing(tmp_path / "rig-a", n_views=6)
+    result = runner.invoke(app, ["ingest", str(folder)])
+    assert result.exit_code == 0, result.output
+    assert "ingested rig-a: 6 views x 6 frames at 64x48" in result.output
+    info = runner.invoke(app, ["info", "rig-a"])
+    assert info.exit_code == 0, info.output
+    for expected in ("views", "6 (0.20 s at 30 fps)", "64x48", "ring", "radius 0.600 m", "size on disk"):
+        assert expected in info.output
+
+    bad, _, _ = make_landing(tmp_path / "rig-b")
+    (bad / "calibration.json").unlink()
+    refused = runner.invoke(app, ["ingest", str(bad)])
+    assert refused.exit_code == 1
+    assert "ingest refused" in refused.output and "no calibration found" in refused.output
+
+    listing = runner.invoke(app, ["ls", "--json"])
+    rows = {r["capture_id"]: r for r in map(json.loads, listing.output.splitlines())}
+    assert rows["rig-a"]["success"] is True and rows["rig-b"]["success"] is False
+    assert "no calibration found" in rows["rig-b"]["failure_reason"]
+    table = runner.invoke(app, ["ls", "--failed"])
+    assert "rig-b" in table.output and "rig-a" not in table.output
+
+
+def test_info_on_unknown_capture_lists_the_valid_ones(home: Path) -> None:
+    result = runner.invoke(app, ["info", "nope"])
+    assert result.exit_code == 1
+    assert "no such capture" in result.output and "valid captures: none" in result.output
