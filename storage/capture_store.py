@@ -32,7 +32,7 @@ import numpy as np
 import zarr
 
 from storage.cameras import CameraRig
-from storage.chunk_io import FRAMES_CHUNK_KEY_ENCODING, FRAMES_COMPRESSOR, ChunkLayout, fast_path_supported, read_images, write_images
+from storage.chunk_io import ImageArrayReader, ImageArrayWriter, create_image_array
 
 CAPTURE_SCHEMA = "hostpg.capture/1"
 STALE_GRACE_S = 60.0
@@ -97,8 +97,7 @@ class Capture:
         if self.attrs.get("schema") != CAPTURE_SCHEMA or not self.attrs.get("complete"):
             raise CaptureError(f"{path}: not a complete {CAPTURE_SCHEMA} group")
         self.frames_array: zarr.Array = self.group["frames"]
-        array_dir = fast_path_supported(self.frames_array)
-        self._layout = ChunkLayout(self.frames_array, array_dir) if array_dir else None
+        self._frames = ImageArrayReader(self.frames_array)
         self._cameras: CameraRig | None = None
 
     # ---- metadata ---------------------------------------------------------------------
@@ -156,9 +155,7 @@ class Capture:
     def frame(self, view: int, frame: int) -> np.ndarray:
         """One image: [H, W, 3] uint8 RGB."""
         self._check_index(view, frame)
-        if self._layout is not None:
-            return read_images(self._layout, [(view, frame)])[0]
-        return self.frames_array[view, frame]
+        return self._frames.block([view], [frame])[0, 0]
 
     def chunk(self, start: int, n_frames: int, views: Sequence[int] | None = None) -> np.ndarray:
         """Frames start..start+n_frames-1 of the given views (default all): [F, V, H, W, 3] uint8.
@@ -171,12 +168,15 @@ class Capture:
         for v in views:
             self._check_index(v, start)
         self._check_index(views[0], start + n_frames - 1)
-        index = [(v, f) for f in range(start, start + n_frames) for v in views]
-        if self._layout is not None:
-            images = read_images(self._layout, index)
-            return np.stack(images).reshape(n_frames, len(views), self.height, self.width, 3)
-        block = np.stack([self.frames_array[v, start:start + n_frames] for v in views], axis=1)
-        return block
+        return self._frames.block(views, range(start, start + n_frames))
+
+    def ground_truth_block(self, name: str, start: int, n_frames: int,
+                           views: Sequence[int] | None = None) -> np.ndarray:
+        """A per-(view, frame) ground-truth array (masks, depth, albedo): [F, V, ...]."""
+        if not self.has_ground_truth or name not in self.group["gt"]:
+            raise CaptureError(f"{self.capture_id}: no ground truth {name!r}")
+        views = list(range(self.n_views)) if views is None else [int(v) for v in views]
+        return ImageArrayReader(self.group["gt"][name]).block(views, range(start, start + n_frames))
 
     def _check_index(self, view: int, frame: int) -> None:
         if not 0 <= view < self.n_views:
@@ -241,12 +241,8 @@ class CaptureWriter:
         cams.create_array("K", data=rig.K.astype(np.float64))
         cams.create_array("dist", data=rig.dist[:, :5].astype(np.float64))
         cams.create_array("world_to_cam", data=rig.world_to_cam.astype(np.float64))
-        self.frames = self.group.create_array(
-            "frames", shape=(len(rig), n_frames, height, width, 3), chunks=(1, 1, height, width, 3),
-            dtype="uint8", compressors=FRAMES_COMPRESSOR, fill_value=0,
-            chunk_key_encoding=FRAMES_CHUNK_KEY_ENCODING)
-        array_dir = fast_path_supported(self.frames)
-        self._layout = ChunkLayout(self.frames, array_dir) if array_dir else None
+        self.frames = create_image_array(self.group, "frames", len(rig), n_frames, (height, width, 3), "uint8")
+        self._frames_writer = ImageArrayWriter(self.frames)
         self._hasher = ContentHasher(rig)
         # One worker keeps frames in order; blake2b releases the GIL, so hashing overlaps writes.
         self._hash_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="hostpg-hash")
@@ -263,10 +259,7 @@ class CaptureWriter:
         if images.shape != expected or images.dtype != np.uint8:
             raise CaptureError(f"{self.capture_id}: frame {frame} has shape {images.shape} "
                                f"{images.dtype}, expected {expected} uint8")
-        if self._layout is not None:
-            write_images(self._layout, [(v, frame) for v in range(len(self.rig))], list(images))
-        else:
-            self.frames[:, frame] = images
+        self._frames_writer.write_frame(frame, images)
         if self._hash_pending is not None:
             self._hash_pending.result()
         self._hash_pending = self._hash_thread.submit(self._hasher.add_frame, images)

@@ -1,4 +1,4 @@
-"""Direct chunk-file access for image arrays in a local Zarr v3 store.
+"""Direct chunk-file access for per-(view, frame) image arrays in a local Zarr v3 store.
 
 zarr-python spends about 0.5-1 ms of Python machinery per chunk; an image chunk costs
 0.1-0.3 ms to read and decode. For the frame arrays (one image per chunk, read in HOST chunks of
@@ -56,12 +56,12 @@ class ChunkLayout:
         return np.frombuffer(data, dtype=self.dtype).reshape(self.chunks)
 
     def encode(self, chunk: np.ndarray) -> bytes:
-        raw = np.ascontiguousarray(chunk, dtype=self.dtype).tobytes()
+        arr = np.ascontiguousarray(chunk, dtype=self.dtype)  # blosc takes its typesize from it
         if self.compressor == "blosc":
-            return _BLOSC.encode(raw)
+            return _BLOSC.encode(arr)
         if self.compressor == "zstd":
-            return Zstd(level=0).encode(raw)
-        return raw
+            return Zstd(level=0).encode(arr)
+        return arr.tobytes()
 
     def read(self, index: Sequence[int]) -> np.ndarray:
         try:
@@ -75,6 +75,48 @@ class ChunkLayout:
         if self.separator == "/":
             path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(self.encode(chunk))
+
+
+def create_image_array(group: zarr.Group, name: str, n_views: int, n_frames: int,
+                       image_shape: tuple[int, ...], dtype: str) -> zarr.Array:
+    """A (V, F, *image_shape) array with one image per chunk, in the layout this module reads."""
+    compressor = FRAMES_COMPRESSOR if np.dtype(dtype).itemsize == 1 else zarr.codecs.BloscCodec(
+        cname="lz4", clevel=5, shuffle="bitshuffle", typesize=np.dtype(dtype).itemsize)
+    return group.create_array(name, shape=(n_views, n_frames, *image_shape),
+                              chunks=(1, 1, *image_shape), dtype=dtype, compressors=compressor,
+                              fill_value=0, chunk_key_encoding=FRAMES_CHUNK_KEY_ENCODING)
+
+
+class ImageArrayWriter:
+    """Writes a (V, F, ...) image array frame by frame, through the direct path when possible."""
+
+    def __init__(self, array: zarr.Array) -> None:
+        self.array = array
+        array_dir = fast_path_supported(array)
+        self.layout = ChunkLayout(array, array_dir) if array_dir else None
+
+    def write_frame(self, frame: int, images: np.ndarray) -> None:
+        """images: [V, *image_shape] for frame ``frame``."""
+        if self.layout is not None:
+            write_images(self.layout, [(v, frame) for v in range(len(images))], list(images))
+        else:
+            self.array[:, frame] = images
+
+
+class ImageArrayReader:
+    """Reads (V, F, ...) image arrays by (view, frame), through the direct path when possible."""
+
+    def __init__(self, array: zarr.Array) -> None:
+        self.array = array
+        array_dir = fast_path_supported(array)
+        self.layout = ChunkLayout(array, array_dir) if array_dir else None
+
+    def block(self, views: Sequence[int], frames: Sequence[int]) -> np.ndarray:
+        """[len(frames), len(views), *image_shape], frame-major (HOST's input order)."""
+        if self.layout is not None:
+            images = read_images(self.layout, [(v, f) for f in frames for v in views])
+            return np.stack(images).reshape(len(frames), len(views), *self.array.shape[2:])
+        return np.stack([np.stack([self.array[v, f] for v in views]) for f in frames])
 
 
 def fast_path_supported(array: zarr.Array) -> Path | None:
@@ -93,8 +135,8 @@ def fast_path_supported(array: zarr.Array) -> Path | None:
         return None
     if len(names) == 2 and names[1] not in ("blosc", "zstd"):
         return None
-    if tuple(array.chunks) != (1,) * (array.ndim - 3) + tuple(array.shape[-3:]):
-        return None  # only whole-image chunks are handled here
+    if array.ndim < 3 or tuple(array.chunks) != (1, 1) + tuple(array.shape[2:]):
+        return None  # only (view, frame)-indexed arrays with one whole image per chunk
     return Path(str(root)) / array.path
 
 
@@ -109,14 +151,14 @@ def _map(layout: ChunkLayout, fn, items) -> list:
 
 
 def read_images(layout: ChunkLayout, leading: Sequence[Sequence[int]]) -> list[np.ndarray]:
-    """Read whole-image chunks at the given leading indices (e.g. [(view, frame), ...])."""
-    tail = (0,) * 3
-    return _map(layout, lambda idx: layout.read((*idx, *tail))[(0,) * len(idx)], leading)
+    """Read the images at (view, frame) indices ``leading``; each has the array's trailing shape."""
+    tail = (0,) * (len(layout.shape) - 2)
+    return _map(layout, lambda idx: layout.read((*idx, *tail))[0, 0], leading)
 
 
 def write_images(layout: ChunkLayout, leading: Sequence[Sequence[int]], images: Sequence[np.ndarray]) -> None:
-    """Encode and write whole-image chunks (in parallel for large images: blosc releases the GIL)."""
-    tail = (0,) * 3
+    """Encode and write images at (view, frame) indices (in parallel for large images)."""
+    tail = (0,) * (len(layout.shape) - 2)
     shape = layout.chunks
     _map(layout, lambda pair: layout.write((*pair[0], *tail), pair[1].reshape(shape)),
          list(zip(leading, images)))

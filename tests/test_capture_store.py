@@ -27,7 +27,7 @@ def test_chunk_reads_return_exactly_the_frames_written(tmp_path: Path) -> None:
     store = CaptureStore(tmp_path)
     data = write_random_capture(store)
     cap = store.open("cap")
-    assert cap._layout is not None  # the direct chunk path is in use
+    assert cap._frames.layout is not None  # the direct chunk path is in use
     for start, n, views in [(0, 5, [0, 2, 4]), (4, 5, None), (8, 1, [3]), (2, 3, [4, 0])]:
         chunk = cap.chunk(start, n, views)
         expected = data[views if views is not None else slice(None), start:start + n].swapaxes(0, 1)
