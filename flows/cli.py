@@ -93,9 +93,16 @@ def print_capture_info(capture_id: str) -> None:
         ("layout", _describe_layout(layout)),
         ("size on disk", f"{size / 1e6:.1f} MB ({size / raw:.0%} of raw)"),
         ("content hash", capture.content_hash),
-        ("source", f"{capture.attrs.get('source', '')} ({capture.attrs.get('calibration_format', '?')})"),
+        ("source", capture.attrs.get("source", "") + (f" ({capture.attrs['calibration_format']})"
+                                                      if "calibration_format" in capture.attrs else "")),
         ("ground truth", "yes" if capture.has_ground_truth else "no"),
     ]
+    if "synthetic" in capture.attrs:
+        cfg = capture.attrs["synthetic"]
+        rows.append(("synthetic", f"{capture.attrs.get('object_name')} ({capture.attrs.get('object_texture')}"
+                                  f"{', symmetric' if capture.attrs.get('object_symmetric') else ''}), "
+                                  f"{cfg['hands']} hand(s), seed {cfg['seed']}, peak rotation "
+                                  f"{cfg['max_rotation_speed_deg']:g} deg/s"))
     for note in capture.attrs.get("ingest_notes", []):
         rows.append(("note", note))
     for key, value in rows:
@@ -158,32 +165,90 @@ def compact() -> None:
 
 
 @app.command()
+def synth(
+    capture_id: Annotated[Optional[str], typer.Option("--id", help="Capture id (default: synth-<object>-s<seed>).")] = None,
+    views: Annotated[int, typer.Option(help="Cameras on the 360-degree ring.")] = 21,
+    frames: Annotated[int, typer.Option(help="Frames at 30 fps.")] = 30,
+    size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 128,
+    seed: Annotated[int, typer.Option(help="Same seed, same capture, bit for bit.")] = 0,
+    obj: Annotated[str, typer.Option("--object", help="box|cylinder|bottle|mug|torus|blob|tool|random, or a mesh file.")] = "random",
+    texture: Annotated[Optional[str], typer.Option(help="checker|stripes|noise|plain (default: by seed).")] = None,
+    texture_image: Annotated[Optional[Path], typer.Option(help="Image file mapped onto the object.")] = None,
+    hands: Annotated[int, typer.Option(help="Hands grasping the object: 0, 1 or 2.")] = 2,
+    noise: Annotated[float, typer.Option(help="Sensor noise, grey levels (sigma).")] = 1.0,
+    distortion: Annotated[float, typer.Option(help="Radial lens distortion k1 (0 = pinhole).")] = 0.0,
+    max_speed: Annotated[float, typer.Option(help="Peak object rotation speed, deg/s.")] = 150.0,
+    mano_dir: Annotated[Optional[Path], typer.Option(help="Folder with MANO_RIGHT.pkl/MANO_LEFT.pkl (default: built-in hand).")] = None,
+    landing: Annotated[Optional[Path], typer.Option(help="Also write a landing folder (videos + calibration.json).")] = None,
+    preview: Annotated[Optional[Path], typer.Option(help="Write a contact sheet PNG (views x frames, with masks).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing capture with the same id.")] = False,
+) -> None:
+    """Render a synthetic capture of hands and an object, with exact ground truth, into the store."""
+    from storage.capture_store import CaptureError, CaptureStore
+    from tasks.synth.capture import SynthConfig, write_synthetic_capture
+
+    settings = _settings()
+    config = SynthConfig(views=views, frames=frames, size=size, seed=seed, object=str(obj), texture=texture,
+                         texture_image=str(texture_image) if texture_image else None, hands=hands,
+                         noise_sigma=noise, distortion_k1=distortion, max_rotation_speed_deg=max_speed,
+                         mano_dir=str(mano_dir) if mano_dir else None)
+    name = capture_id or f"synth-{Path(str(obj)).stem}-s{seed}"
+    try:
+        capture = write_synthetic_capture(CaptureStore(settings.captures_dir), config, name, landing=landing,
+                                          overwrite=overwrite, progress=sys.stderr.isatty())
+    except (ValueError, CaptureError) as exc:
+        _fail(str(exc))
+    typer.echo(f"synthesized {name}: {capture.attrs['object_name']} ({capture.attrs['object_texture']}), "
+               f"{hands} hand(s), {views} views x {frames} frames at {size}x{size} -> {capture.path}")
+    if landing:
+        typer.echo(f"landing folder: {landing} (ingest it with `hostpg ingest {landing}`)")
+    if preview:
+        from tasks.synth.preview import write_contact_sheet
+
+        typer.echo(f"contact sheet: {write_contact_sheet(capture, preview)}")
+
+
+@app.command()
 def demo(
-    views: Annotated[int, typer.Option(help="Cameras on the ring.")] = 8,
+    views: Annotated[int, typer.Option(help="Cameras on the ring.")] = 21,
     frames: Annotated[int, typer.Option(help="Frames to render.")] = 30,
     size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 128,
+    seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
 ) -> None:
-    """Render a small multi-camera landing folder, ingest it and print its summary."""
+    """Synthesize a capture (with ground truth) as a landing folder, ingest it, print its summary."""
     import shutil
+    import time
+
+    import numpy as np
 
     from storage.capture_store import CaptureStore
     from storage.manifest import Manifest
     from tasks.ingest import ingest_capture
-    from tasks.landing import write_landing
-    from tasks.synth.rig import ring_rig
-    from tasks.synth.toy_scene import render_box_frames
+    from tasks.synth.capture import SynthConfig, write_synthetic_capture
 
     settings = _settings()
+    store = CaptureStore(settings.captures_dir)
     landing = settings.landing_dir / "demo"
     shutil.rmtree(landing, ignore_errors=True)
-    rig = ring_rig(views, size=(size, size))
-    typer.echo(f"writing landing folder {landing} ({views} cameras x {frames} frames, mp4)")
-    write_landing(landing, rig, render_box_frames(rig, frames), fps=30.0, media="video")
-    summary = ingest_capture(landing, CaptureStore(settings.captures_dir), Manifest(settings.manifest_dir),
-                             capture_id="demo", overwrite=True, progress=sys.stderr.isatty())
-    typer.echo(f"ingested {summary.capture_id} -> {summary.path}")
+    started = time.perf_counter()
+    typer.echo(f"1/2 synthesizing {views} cameras x {frames} frames at {size}x{size} (seed {seed}) "
+               f"-> capture demo-synthetic + landing folder {landing}")
+    truth = write_synthetic_capture(store, SynthConfig(views=views, frames=frames, size=size, seed=seed),
+                                    "demo-synthetic", landing=landing, overwrite=True,
+                                    progress=sys.stderr.isatty())
+    typer.echo(f"    {truth.attrs['object_name']} ({truth.attrs['object_texture']}) held by two hands, "
+               f"{time.perf_counter() - started:.1f} s")
+    typer.echo("2/2 ingesting the landing folder as a user's capture would be -> capture demo")
+    summary = ingest_capture(landing, store, Manifest(settings.manifest_dir), capture_id="demo",
+                             overwrite=True, progress=sys.stderr.isatty())
+    ingested = store.open("demo")
+    a = ingested.chunk(0, summary.n_frames).astype(np.float64)
+    b = truth.chunk(0, summary.n_frames).astype(np.float64)
+    psnr = 10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12))
     print_capture_info("demo")
-    typer.echo("next: `hostpg ls` lists the manifest; `hostpg info demo` prints this summary again")
+    typer.echo(f"video round trip: PSNR {psnr:.1f} dB against the rendered frames; ground truth "
+               f"(masks, depth, albedo, poses, hand parameters) is in capture demo-synthetic")
+    typer.echo(f"done in {time.perf_counter() - started:.1f} s. Next: `hostpg ls`, `hostpg info demo-synthetic`")
 
 
 if __name__ == "__main__":

@@ -42,11 +42,16 @@ class ChunkLayout:
         self.dtype = np.dtype(array.dtype)
         self.fill_value = meta.fill_value
         self.separator = meta.chunk_key_encoding.separator
+        self._prefix = str(array_dir) + os.sep + "c" + self.separator
         names = [c.to_dict()["name"] for c in meta.codecs]
         self.compressor = names[1] if len(names) == 2 else None
 
     def path(self, index: Sequence[int]) -> Path:
-        return self.array_dir / ("c" + self.separator + self.separator.join(str(i) for i in index))
+        return Path(self.key(index))
+
+    def key(self, index: Sequence[int]) -> str:
+        """The chunk's file path as a string (hot path: no Path objects)."""
+        return self._prefix + self.separator.join(map(str, index))
 
     def decode(self, data: bytes) -> np.ndarray:
         if self.compressor == "blosc":
@@ -65,16 +70,24 @@ class ChunkLayout:
 
     def read(self, index: Sequence[int]) -> np.ndarray:
         try:
-            data = self.path(index).read_bytes()
+            with open(self.key(index), "rb") as handle:
+                data = handle.read()
         except FileNotFoundError:  # zarr does not write chunks equal to the fill value
             return np.full(self.chunks, self.fill_value, dtype=self.dtype)
         return self.decode(data)
 
     def write(self, index: Sequence[int], chunk: np.ndarray) -> None:
-        path = self.path(index)
+        key = self.key(index)
         if self.separator == "/":
-            path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(self.encode(chunk))
+            os.makedirs(os.path.dirname(key), exist_ok=True)
+        data = self.encode(chunk)
+        fd = os.open(key, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+        finally:
+            os.close(fd)
 
 
 def create_image_array(group: zarr.Group, name: str, n_views: int, n_frames: int,

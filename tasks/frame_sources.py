@@ -32,10 +32,15 @@ class SourceInfo:
 
 
 class VideoSource:
-    """A video decoded with OpenCV (FFmpeg backend)."""
+    """A video decoded with OpenCV (FFmpeg backend).
+
+    probe() keeps the opened decoder and its first frame, so the stream that follows does not
+    open and seek the file a second time (opening H.264 costs about as much as a few frames).
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = path
+        self._probed: tuple[cv2.VideoCapture, np.ndarray] | None = None
 
     def _open(self) -> cv2.VideoCapture:
         cap = cv2.VideoCapture(str(self.path))
@@ -44,30 +49,44 @@ class VideoSource:
         return cap
 
     def probe(self) -> SourceInfo:
+        self.close()
         cap = self._open()
-        try:
-            n = int(round(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
-            fps = cap.get(cv2.CAP_PROP_FPS)
-            ok, frame = cap.read()
-            if not ok or frame is None:
-                raise SourceError(f"{self.path}: unreadable video (no frame decodes)")
-            height, width = frame.shape[:2]
-            if n <= 0:  # container without a frame count: count by decoding
-                n = 1
-                while cap.grab():
-                    n += 1
-        finally:
+        n = int(round(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        ok, frame = cap.read()
+        if not ok or frame is None:
             cap.release()
+            raise SourceError(f"{self.path}: unreadable video (no frame decodes)")
+        height, width = frame.shape[:2]
+        if n <= 0:  # container without a frame count: count by decoding, then reopen
+            n = 1
+            while cap.grab():
+                n += 1
+            cap.release()
+        else:
+            self._probed = (cap, frame)
         return SourceInfo(n, width, height, float(fps) if fps and fps > 0 else None)
 
+    def close(self) -> None:
+        if self._probed is not None:
+            self._probed[0].release()
+            self._probed = None
+
     def frames(self, n_frames: int) -> Iterator[np.ndarray]:
-        cap = self._open()
+        if self._probed is not None:
+            cap, first = self._probed
+            self._probed = None
+        else:
+            cap, first = self._open(), None
         try:
             for index in range(n_frames):
-                ok, frame = cap.read()
-                if not ok or frame is None:
-                    raise SourceError(f"{self.path}: truncated video: decoding stopped at frame "
-                                      f"{index} of {n_frames}")
+                if index == 0 and first is not None:
+                    frame = first
+                else:
+                    ok, frame = cap.read()
+                    if not ok or frame is None:
+                        raise SourceError(f"{self.path}: truncated video: decoding stopped at frame "
+                                          f"{index} of {n_frames}")
                 yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
         finally:
             cap.release()
@@ -98,6 +117,9 @@ class ImageFolderSource:
         if image is None:
             raise SourceError(f"{path}: unreadable image")
         return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+    def close(self) -> None:
+        """Nothing held between probe and stream (images are opened one by one)."""
 
     def probe(self) -> SourceInfo:
         height, width = self._read(self.paths[0]).shape[:2]

@@ -75,7 +75,25 @@ def _check_frame_counts(infos: dict[str, SourceInfo], media: dict[str, str], tri
 
 def plan_ingest(landing: Path, capture_id: str | None = None, trim: bool = False,
                 fps: float | None = None) -> IngestPlan:
-    """Validate a landing folder and decide the capture's shape; raises IngestError."""
+    """Validate a landing folder and decide the capture's shape; raises IngestError.
+
+    The plan's sources stay open (probed decoders); stream them or call ``close_sources``.
+    """
+    sources: list[FrameSource] = []
+    try:
+        return _plan(landing, capture_id, trim, fps, sources)
+    except BaseException:
+        close_sources(sources)
+        raise
+
+
+def close_sources(sources: list[FrameSource]) -> None:
+    for source in sources:
+        source.close()
+
+
+def _plan(landing: Path, capture_id: str | None, trim: bool, fps: float | None,
+          opened: list[FrameSource]) -> IngestPlan:
     landing = Path(landing)
     if not landing.is_dir():
         raise IngestError(f"{landing}: not a folder")
@@ -99,6 +117,7 @@ def plan_ingest(landing: Path, capture_id: str | None = None, trim: bool = False
     except CalibrationError as exc:
         raise IngestError(str(exc)) from exc
     ordered = [sources[n] for n in rig.names]
+    opened.extend(ordered)
     try:
         infos = {n: s.probe() for n, s in zip(rig.names, ordered)}
     except SourceError as exc:
@@ -188,8 +207,10 @@ def ingest_capture(landing: Path, store: CaptureStore, manifest: Manifest | None
             existing = store.open(cid)
             if existing.attrs.get("source_fingerprint") == plan.fingerprint and not overwrite:
                 log.info("capture %s already ingested from unchanged inputs", cid)
+                close_sources(plan.sources)
                 return existing.summary()
             if not overwrite:
+                close_sources(plan.sources)
                 raise IngestError(f"capture {cid!r} already exists with different content "
                                   "(use --overwrite to replace it)")
         summary = _write_capture(plan, store, landing, overwrite, progress)

@@ -13,7 +13,7 @@ from flows.cli import app
 from conftest import make_landing
 
 runner = CliRunner()
-COMMANDS = ["config", "ingest", "info", "ls", "compact", "demo"]
+COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "demo"]
 
 
 def test_console_script_help_lists_every_command() -> None:
@@ -66,3 +66,15 @@ def test_info_on_unknown_capture_lists_the_valid_ones(home: Path) -> None:
     result = runner.invoke(app, ["info", "nope"])
     assert result.exit_code == 1
     assert "no such capture" in result.output and "valid captures: none" in result.output
+
+
+def test_synth_writes_a_capture_with_ground_truth_and_a_landing_folder(home: Path, tmp_path: Path) -> None:
+    result = runner.invoke(app, ["synth", "--views", "3", "--frames", "2", "--size", "32", "--object", "box",
+                                 "--hands", "1", "--landing", str(tmp_path / "land")])
+    assert result.exit_code == 0, result.output
+    assert "synthesized synth-box-s0: box" in result.output
+    assert (tmp_path / "land" / "calibration.json").is_file() and (tmp_path / "land" / "READY").is_file()
+    info = runner.invoke(app, ["info", "synth-box-s0"])
+    assert "ground truth │ yes" in info.output or "yes" in info.output.split("ground truth")[1][:20]
+    bad = runner.invoke(app, ["synth", "--object", "teapot", "--views", "2", "--frames", "1", "--size", "16"])
+    assert bad.exit_code == 1 and "unknown object 'teapot'" in bad.output

@@ -1,8 +1,9 @@
-"""A small rendered scene for the foundation demo: a checkered box tumbling in front of a rig.
+"""A small rendered scene: a checkered box tumbling in front of a rig.
 
 It is drawn with exact pinhole projection (OpenCV ``projectPoints``, distortion included),
 back-face culling and painter's ordering, so every camera sees the same consistent 3D motion.
-The full synthetic world with hands (tasks/synth, issue 3) supersedes it in the demo.
+It renders in milliseconds, so ingest tests and the ingest benchmark use it as footage; the
+synthetic world with hands (tasks/synth/capture.py) is what the demo and accuracy tests use.
 """
 
 from __future__ import annotations
