@@ -253,3 +253,19 @@ def test_dtype_device_and_batch_forms():
     hand32 = hand.to(torch.float32)
     assert hand32(pose=pose.float()).vertices.dtype == torch.float32
     assert hand32.faces.dtype == torch.int64
+
+
+def test_interpolate_pose_batched_fractions_match_scalar_calls() -> None:
+    from models.hand import interpolate_pose
+
+    hand = hand_model("right")
+    a, b = hand.pose_preset("relaxed").numpy(), hand.pose_preset("fist").numpy()
+    fractions = np.random.default_rng(0).uniform(0, 1, size=(4, 16))
+    batched = interpolate_pose(a, b, fractions)
+    for k in range(4):
+        for j in range(16):
+            np.testing.assert_allclose(batched[k, j], interpolate_pose(a, b, fractions[k, j])[j], atol=1e-12)
+    np.testing.assert_allclose(interpolate_pose(a, b, 0.0), a, atol=1e-12)
+    np.testing.assert_allclose(interpolate_pose(a, b, 1.0), b, atol=1e-9)
+    with pytest.raises(ValueError, match="expected a scalar"):
+        interpolate_pose(a, b, np.zeros(5))

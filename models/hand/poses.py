@@ -112,10 +112,19 @@ def pose_preset(name: str, joints: np.ndarray, side: str = "right") -> np.ndarra
     return pose_from_angles(_PRESETS[name], joints, side)
 
 
-def interpolate_pose(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
-    """Per-joint spherical interpolation between two (16, 3) poses, t in [0, 1]."""
-    out = np.zeros_like(a)
-    for j in range(len(a)):
-        ra, rb = Rotation.from_rotvec(a[j]), Rotation.from_rotvec(b[j])
-        out[j] = (ra * Rotation.from_rotvec(t * (ra.inv() * rb).as_rotvec())).as_rotvec()
-    return out
+def interpolate_pose(a: np.ndarray, b: np.ndarray, t: float | np.ndarray) -> np.ndarray:
+    """Per-joint spherical interpolation between two (J, 3) poses, vectorised.
+
+    t: a scalar, or an array broadcastable to (..., J) giving one fraction per joint (e.g. a
+    curl per finger for a batch of candidate grasps). Returns (..., J, 3); (J, 3) for scalar t.
+    """
+    ra = Rotation.from_rotvec(np.asarray(a, float))
+    rel = (ra.inv() * Rotation.from_rotvec(np.asarray(b, float))).as_rotvec()  # (J, 3)
+    t = np.asarray(t, float)
+    if t.ndim and t.shape[-1] != len(rel):
+        raise ValueError(f"t has shape {t.shape}; expected a scalar or (..., {len(rel)})")
+    frac = t if t.ndim else np.full(len(rel), float(t))
+    lead = frac.shape[:-1]
+    step = Rotation.from_rotvec((frac[..., None] * rel).reshape(-1, 3))
+    base = Rotation.from_rotvec(np.tile(np.asarray(a, float), (int(np.prod(lead)), 1)))
+    return (base * step).as_rotvec().reshape(lead + rel.shape)

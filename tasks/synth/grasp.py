@@ -17,7 +17,7 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from models.hand import HandModel
+from models.hand import HandModel, interpolate_pose
 
 FINGER_JOINTS = {"index": (1, 2, 3), "middle": (4, 5, 6), "pinky": (7, 8, 9), "ring": (10, 11, 12),
                  "thumb": (13, 14, 15)}
@@ -84,9 +84,6 @@ class GraspPlanner:
             self.rest_joints = hand.rest_joints(torch.as_tensor(betas[None], dtype=torch.float32))[0].numpy().astype(np.float64)
         self.open_pose = hand.pose_preset("relaxed").numpy().astype(np.float64)
         self.closed_pose = hand.pose_preset("fist").numpy().astype(np.float64)
-        # Per-joint rotation from open to closed, so a curl t is open * exp(t * log(rel)).
-        self._open_rot = Rotation.from_rotvec(self.open_pose)
-        self._rel = (self._open_rot.inv() * Rotation.from_rotvec(self.closed_pose)).as_rotvec()
         J = self.rest_joints
         finger = J[4] - J[0]
         self.finger_dir = finger / np.linalg.norm(finger)
@@ -106,12 +103,10 @@ class GraspPlanner:
 
     def articulations(self, curls: np.ndarray) -> np.ndarray:
         """Poses [K, 16, 3] for per-finger curls [K, 5] (FINGER_JOINTS order; 0 open, 1 fist)."""
-        K = len(curls)
-        t = np.zeros((K, 16))
+        t = np.zeros((len(curls), 16))
         for f, joints in enumerate(FINGER_JOINTS.values()):
             t[:, list(joints)] = curls[:, f:f + 1]
-        blend = Rotation.from_rotvec((t[..., None] * self._rel[None]).reshape(-1, 3))
-        pose = (Rotation.from_rotvec(np.tile(self.open_pose, (K, 1))) * blend).as_rotvec().reshape(K, 16, 3)
+        pose = interpolate_pose(self.open_pose, self.closed_pose, t)
         pose[:, 0] = 0.0
         return pose
 
