@@ -160,3 +160,27 @@ def test_object_motion_reaches_the_requested_peak_rotation_speed(peak: float) ->
     assert speed.max() == pytest.approx(peak, rel=0.05)
     np.testing.assert_allclose(np.einsum("fij,fkj->fik", poses[:, :3, :3], poses[:, :3, :3]),
                                np.tile(np.eye(3), (90, 1, 1)), atol=1e-9)
+
+
+@pytest.mark.parametrize("suffix", [".stl", ".obj", ".ply"])
+def test_any_mesh_file_becomes_a_hand_held_object(tmp_path: Path, suffix: str) -> None:
+    from tasks.synth.objects import HANDHELD_SIZE_M, make_object
+
+    path = tmp_path / f"capsule{suffix}"
+    trimesh.creation.capsule(height=2.0, radius=0.5).export(path)  # 3 units long, any scale
+    obj = make_object(str(path), seed=0, texture="checker")
+    assert obj.name == "capsule"
+    assert max(obj.mesh.extents) == pytest.approx(HANDHELD_SIZE_M, rel=1e-6)
+    np.testing.assert_allclose(obj.mesh.bounds.mean(axis=0), 0.0, atol=1e-9)
+    cap, _ = synth(tmp_path, object=str(path), hands=0, views=2, frames=1, size=48)
+    assert (cap.ground_truth_block("masks", 0, 1) == OBJECT).any()
+
+
+def test_bad_object_inputs_are_refused_clearly(tmp_path: Path) -> None:
+    from tasks.synth.objects import make_object
+
+    with pytest.raises(ValueError, match="unknown object 'teapot'"):
+        make_object("teapot")
+    (tmp_path / "broken.obj").write_text("this is not a mesh\n")
+    with pytest.raises(ValueError, match="broken.obj"):
+        make_object(str(tmp_path / "broken.obj"))

@@ -43,6 +43,7 @@ class SynthConfig:
     hands: int = 2
     fps: float = 30.0
     radius_m: float = 0.6
+    heights_m: tuple[float, float] = (-0.15, 0.35)  # camera heights spread over this range
     fov_deg: float = 30.0
     distortion_k1: float = 0.0
     noise_sigma: float = 1.0  # grey levels
@@ -82,7 +83,8 @@ def _presence(rng: np.random.Generator, n_frames: int, enters: bool) -> np.ndarr
 
 def build_scene(config: SynthConfig) -> SynthScene:
     rng = np.random.default_rng(config.seed)
-    rig = ring_rig(config.views, radius=config.radius_m, size=(config.size, config.size),
+    rig = ring_rig(config.views, radius=config.radius_m, heights=tuple(config.heights_m),
+                   size=(config.size, config.size),
                    fov_deg=config.fov_deg, fps=config.fps)
     if config.distortion_k1:
         rig.dist[:, 0] = config.distortion_k1 * rng.uniform(0.5, 1.0, len(rig))
