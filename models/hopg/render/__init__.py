@@ -1,0 +1,120 @@
+"""Differentiable 2D Gaussian (surfel) splatting renderer for HOPG.
+
+One entry point, :func:`render`, with interchangeable backends:
+
+* ``"tile"``  — pure PyTorch, CPU friendly, tile-binned (the default off-GPU);
+* ``"dense"`` — every splat at every pixel; reference for tests/benchmarks only;
+* ``"gsplat"`` — gsplat's CUDA ``rasterization_2dgs`` (needs CUDA + gsplat);
+* ``"auto"``  — gsplat when usable for the inputs' device, else tile.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from .dense import render_dense
+from .gsplat_backend import GsplatUnavailableError, gsplat_available, render_gsplat
+from .tile import render_tile
+from .types import NUM_LABELS, RenderInputs, RenderOutput, prepare_inputs
+
+Backend = Literal["auto", "tile", "dense", "gsplat"]
+
+__all__ = [
+    "Backend",
+    "GsplatUnavailableError",
+    "RenderInputs",
+    "RenderOutput",
+    "gsplat_available",
+    "normals_to_world",
+    "render",
+    "resolve_backend",
+]
+
+
+def render(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    colors: Tensor,
+    labels: Tensor | None,
+    world_to_cam: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    background: Tensor | float | None = None,
+    near: float = 0.01,
+    far: float = 100.0,
+    backend: Backend = "auto",
+    num_labels: int = NUM_LABELS,
+    tile_size: int | None = None,
+    max_pairs: int | None = None,
+    checkpoint_batches: bool | None = None,
+) -> RenderOutput:
+    """Render V views of N surfels; differentiable w.r.t. all float inputs.
+
+    Args:
+        means: Splat centres, world frame, metres. [N, 3]
+        quats: Rotations as quaternions (w, x, y, z); normalised here. The rotated
+            x/y axes are the tangent axes, z the normal. [N, 4]
+        scales: Standard deviations along the two tangent axes, metres. [N, 2]
+        opacities: Opacities in [0, 1]. [N]
+        colors: Features to blend (RGB or any C channels); per view if the
+            appearance is view dependent. [N, C] or [V, N, C]
+        labels: Segmentation label per splat (0 background, 1 left hand,
+            2 right hand, 3 object); None means all background. [N] int64
+        world_to_cam: OpenCV world-to-camera transforms (R|t). [V, 4, 4]
+        K: Intrinsics in pixels. [V, 3, 3]
+        width, height: Image size in pixels.
+        background: Background feature, scalar, [C] or [V, C]; default 0.
+        near, far: Splats whose centre depth is outside (near, far) are culled and
+            pixels whose hit depth is <= near skipped; also the 2DGS distortion range.
+        backend: "tile", "dense", "gsplat" or "auto" (see module docstring).
+        num_labels: Channels of ``label_alpha``.
+        tile_size: Tile edge for the tile (default 4) / gsplat (default 16) backends.
+        max_pairs: Pixel x splat pairs per vectorised batch (tile/dense memory knob).
+        checkpoint_batches: Tile backend only: recompute batches in backward to
+            save memory; None decides from the call's size (see ``render_tile``).
+
+    Returns:
+        :class:`RenderOutput` with [V, H, W(, ...)] maps: color, alpha, depth,
+        median_depth, pgsr_depth, normals (camera frame), distortion,
+        label_alpha; and ``visible`` [V, N].
+    """
+    inp = prepare_inputs(
+        means, quats, scales, opacities, colors, labels, world_to_cam, K, width, height,
+        background, near, far, num_labels,
+    )
+    chosen = resolve_backend(backend, means.device)
+    if chosen == "gsplat":
+        return render_gsplat(inp, tile_size=tile_size or 16)
+    if chosen == "dense":
+        return render_dense(inp, **({"max_pairs": max_pairs} if max_pairs else {}))
+    return render_tile(
+        inp,
+        tile_size=tile_size or 4,
+        checkpoint_batches=checkpoint_batches,
+        **({"max_pairs": max_pairs} if max_pairs else {}),
+    )
+
+
+def resolve_backend(backend: Backend, device: torch.device) -> str:
+    """Map "auto" to a concrete backend; fail loudly if gsplat is asked for but unusable."""
+    if backend == "auto":
+        return "gsplat" if gsplat_available(device) else "tile"
+    if backend == "gsplat" and not gsplat_available(device):
+        raise GsplatUnavailableError(
+            "backend='gsplat' requested but gsplat/CUDA is not usable for tensors on "
+            f"{device} (cuda_available={torch.cuda.is_available()}); use backend='tile'"
+        )
+    if backend not in ("tile", "dense", "gsplat"):
+        raise ValueError(f"unknown backend {backend!r}; expected auto, tile, dense or gsplat")
+    return backend
+
+
+def normals_to_world(normals: Tensor, world_to_cam: Tensor) -> Tensor:
+    """Rotate rendered camera-frame normals [V, H, W, 3] into the world frame."""
+    return torch.einsum("vji,vhwj->vhwi", world_to_cam[:, :3, :3], normals)
