@@ -165,6 +165,49 @@ def compact() -> None:
 
 
 @app.command()
+def track(
+    capture_id: Annotated[str, typer.Argument(help="Capture id (see `hostpg ls`).")],
+    from_gt_noise: Annotated[bool, typer.Option("--from-gt-noise", help="Make window predictions from the capture's ground truth plus noise instead of reading HOST outputs.")] = False,
+    rotation_noise: Annotated[float, typer.Option(help="GT noise: RMS rotation noise per window, deg.")] = 2.0,
+    noise_per: Annotated[str, typer.Option(help="GT noise: rotation noise per 'window' or per 'prediction'.")] = "window",
+    drift: Annotated[float, typer.Option(help="GT noise: rotation bias per frame of window offset, deg.")] = 0.1,
+    translation_noise: Annotated[float, typer.Option(help="GT noise: translation std per axis, m.")] = 0.005,
+    outliers: Annotated[float, typer.Option(help="GT noise: share of windows replaced by random rotations.")] = 0.1,
+    depth_noise: Annotated[float, typer.Option(help="GT noise: depth std, m.")] = 0.002,
+    depth_missing: Annotated[float, typer.Option(help="GT noise: share of object pixels without depth.")] = 0.05,
+    seed: Annotated[int, typer.Option(help="GT noise: seed.")] = 0,
+) -> None:
+    """Object tracking: PGO over window predictions, frame-to-model ICP, canonical fusion, TSDF mesh."""
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureStore
+    from tasks.gt_predictions import NoiseModel
+    from tasks.track import track_capture
+    from tasks.tracking_types import TrackingInputError
+
+    settings = _settings()
+    noise = None
+    if from_gt_noise:
+        if noise_per not in ("window", "prediction"):
+            _fail(f"--noise-per must be 'window' or 'prediction', not {noise_per!r}")
+        noise = NoiseModel(rotation_noise_deg=rotation_noise, rotation_noise_per=noise_per,
+                           rotation_drift_deg_per_frame=drift, translation_noise_m=translation_noise,
+                           outlier_fraction=outliers, depth_noise_m=depth_noise,
+                           depth_missing_fraction=depth_missing, seed=seed)
+    try:
+        summary = track_capture(capture_id, AssetStore(settings.assets_dir), CaptureStore(settings.captures_dir),
+                                from_gt_noise=noise, progress=sys.stderr.isatty())
+    except TrackingInputError as exc:
+        _fail(str(exc))
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(show_header=False, title=f"track {capture_id} -> run {summary['run_id']}")
+    for key, value in summary.items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    Console().print(table)
+
+
+@app.command()
 def synth(
     capture_id: Annotated[Optional[str], typer.Option("--id", help="Capture id (default: synth-<object>-s<seed>).")] = None,
     views: Annotated[int, typer.Option(help="Cameras on the 360-degree ring.")] = 21,

@@ -13,7 +13,7 @@ from flows.cli import app
 from conftest import make_landing
 
 runner = CliRunner()
-COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "demo"]
+COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo"]
 
 
 def test_console_script_help_lists_every_command() -> None:
@@ -78,3 +78,19 @@ def test_synth_writes_a_capture_with_ground_truth_and_a_landing_folder(home: Pat
     assert "ground truth │ yes" in info.output or "yes" in info.output.split("ground truth")[1][:20]
     bad = runner.invoke(app, ["synth", "--object", "teapot", "--views", "2", "--frames", "1", "--size", "16"])
     assert bad.exit_code == 1 and "unknown object 'teapot'" in bad.output
+
+
+def test_track_from_gt_noise_writes_a_run_and_reports_errors(home: Path) -> None:
+    made = runner.invoke(app, ["synth", "--id", "t", "--views", "4", "--frames", "12", "--size", "48",
+                               "--object", "box", "--hands", "0", "--texture", "checker"])
+    assert made.exit_code == 0, made.output
+    no_host = runner.invoke(app, ["track", "t"])
+    assert no_host.exit_code == 1 and "no asset run" in no_host.output and "host/" in no_host.output
+    result = runner.invoke(app, ["track", "t", "--from-gt-noise", "--outliers", "0"])
+    assert result.exit_code == 0, result.output
+    assert "rotation" in result.output and "gt_noise" in result.output
+    again = runner.invoke(app, ["track", "t"])  # now reads the host/ that run wrote
+    assert again.exit_code == 0, again.output
+    assert "│ source" in again.output and "host" in again.output
+    unknown = runner.invoke(app, ["track", "nope", "--from-gt-noise"])
+    assert unknown.exit_code == 1 and "nope" in unknown.output

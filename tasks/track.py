@@ -1,0 +1,268 @@
+"""The tracking stage: window predictions + dense maps -> PGO -> ICP + fusion -> TSDF mesh.
+
+``run_tracking`` is the pure computation (arrays in, dataclasses out). ``track_capture`` is the
+stage entry point: it reads HOST's ``host/`` outputs from the capture's latest asset run that has
+them (or, with ``from_gt_noise``, makes them from a synthetic capture's ground truth and stores
+them as that run's ``host/``), runs the computation and commits ``track/`` and ``export/`` into a
+new asset run under ``assets/<capture_id>/``. It returns a small summary dict.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import zarr
+
+from storage.asset_store import AssetRun, AssetStore
+from storage.capture_store import Capture, CaptureError, CaptureStore
+from tasks.gt_predictions import (GroundTruthObservations, NoiseModel, canonical_gt_mesh, surface_accuracy_m,
+                                  trajectory_errors, window_predictions_from_gt)
+from tasks.icp import IcpConfig, icp_refine
+from tasks.pose_graph import PoseGraphConfig, optimise_pose_graph
+from tasks.tracking_types import (EXPORT_STAGE, FLAG_DEGENERATE, FLAG_NAMES, FLAG_REJECTED, HOST_STAGE,
+                                  TRACK_STAGE, FrameObservation, IcpResult, ObjectMesh, ObservationSource,
+                                  PoseGraphResult, TrackingInputError, WindowPredictions,
+                                  read_host_predictions, write_host_predictions)
+from tasks.tsdf import TsdfConfig, integrate_tsdf, write_ply
+
+MESH_PLY = "object_mesh.ply"  # in files_dir(run)
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """All settings of the stage. window_size / stride only matter for GT-noise predictions;
+    ambiguous_fraction: share of degenerate frames above which the whole track is called ambiguous."""
+
+    pose_graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    icp: IcpConfig = field(default_factory=IcpConfig)
+    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
+    window_size: int = 5
+    stride: int = 1
+    ambiguous_fraction: float = 0.5
+
+    def to_attrs(self) -> dict:
+        return asdict(self)
+
+    def hash(self, *extra: Any) -> str:
+        blob = json.dumps([self.to_attrs(), *extra], sort_keys=True, default=str).encode()
+        return "blake2b:" + hashlib.blake2b(blob, digest_size=16).hexdigest()
+
+
+@dataclass
+class TrackingOutputs:
+    """Everything the stage computes (see the result types for shapes)."""
+
+    pgo: PoseGraphResult
+    icp: IcpResult
+    mesh: ObjectMesh
+    ambiguous: bool
+    symmetry_axis: np.ndarray  # [3] canonical, zeros unless ambiguous
+
+    @property
+    def frames_per_second(self) -> float:
+        """PGO + ICP throughput (the paper's ~1 frame/s figure); TSDF is not included."""
+        return len(self.icp.flags) / max(self.pgo.seconds + self.icp.seconds, 1e-9)
+
+
+class ImageColours:
+    """Adds capture colours (resized to the depth resolution) to a source that has none."""
+
+    def __init__(self, source: ObservationSource, capture: Capture) -> None:
+        self.source, self.capture = source, capture
+        self.cameras, self.n_frames = source.cameras, source.n_frames
+
+    def frame(self, f: int) -> FrameObservation:
+        obs = self.source.frame(f)
+        if obs.colours is None:
+            images = self.capture.chunk(f, 1)[0]
+            h, w = self.cameras.height, self.cameras.width
+            if images.shape[1:3] != (h, w):
+                images = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in images])
+            obs.colours = images
+        return obs
+
+
+def symmetry_axis(icp: IcpResult) -> np.ndarray:
+    """Mean weak rotation axis [3] of the degenerate frames (sign-aligned), canonical frame."""
+    axes = icp.weak_axis[icp.flagged(FLAG_DEGENERATE)]
+    if len(axes) == 0:
+        return np.zeros(3)
+    axes = np.where((axes @ axes[0] < 0)[:, None], -axes, axes)
+    mean = axes.mean(axis=0)
+    return mean / max(np.linalg.norm(mean), 1e-12)
+
+
+def run_tracking(windows: WindowPredictions, source: ObservationSource, config: TrackConfig = TrackConfig(),
+                 progress: bool = False) -> TrackingOutputs:
+    """PGO on the windows, ICP + fusion on the dense maps, TSDF mesh of the accepted frames."""
+    if source.n_frames != windows.n_frames:
+        raise TrackingInputError(f"{windows.n_frames} frames of window predictions but {source.n_frames} "
+                                 "frames of dense maps")
+    pgo = optimise_pose_graph(windows, config.pose_graph)
+    if progress:
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task("ICP + fusion", total=windows.n_frames)
+            icp = icp_refine(source, pgo.object_to_world, config.icp, on_frame=lambda f: bar.advance(task))
+    else:
+        icp = icp_refine(source, pgo.object_to_world, config.icp)
+    good = np.flatnonzero((icp.flags & FLAG_REJECTED) == 0)
+    stride = max(1, config.tsdf.frame_stride)
+    frames = good[::stride] if len(good) else np.arange(0, windows.n_frames, stride)
+    mesh = integrate_tsdf(source, icp.object_to_world, config.tsdf, frames=frames)
+    ambiguous = bool(icp.flagged(FLAG_DEGENERATE).mean() >= config.ambiguous_fraction)
+    return TrackingOutputs(pgo, icp, mesh, ambiguous, symmetry_axis(icp) if ambiguous else np.zeros(3))
+
+
+# ---- asset store I/O ------------------------------------------------------------------------
+
+
+def latest_host_run(assets: AssetStore, capture_id: str) -> AssetRun:
+    """The newest run of the capture with a committed ``host/`` stage."""
+    for cid, run_id in reversed(assets.list_runs(capture_id)):
+        run = assets.open_run(cid, run_id, mode="r")
+        if run.has_stage(HOST_STAGE):
+            return run
+    raise TrackingInputError(f"capture {capture_id!r}: no asset run under {assets.root / capture_id} has HOST "
+                             "outputs (host/); run HOST inference first, or pass from_gt_noise for a "
+                             "synthetic capture")
+
+
+def files_dir(run: AssetRun) -> Path:
+    """Where a run's exported files go: ``assets/<capture_id>/<run_id>.files/`` (beside the Zarr
+    group, not inside it, so Zarr never meets foreign files; ``list_runs`` ignores it)."""
+    return run.path.parent / f"{run.run_id}.files"
+
+
+def write_track_group(group: zarr.Group, out: TrackingOutputs, windows: WindowPredictions) -> None:
+    """The ``track/`` layout: poses after PGO and ICP, per-frame ICP quality and flags, per-window
+    PGO residuals, the canonical cloud and the TSDF mesh."""
+    pgo, icp = out.pgo, out.icp
+    arrays = {
+        "object_to_world_pgo": pgo.object_to_world, "object_to_world_icp": icp.object_to_world,
+        "object_to_world": icp.object_to_world, "icp_fitness": icp.fitness, "icp_rmse": icp.rmse,
+        "icp_degeneracy": icp.degeneracy, "icp_weak_axis": icp.weak_axis, "flags": icp.flags,
+        "window_starts": windows.window_starts, "window_residual_deg": pgo.window_residual_deg,
+        "window_max_residual_deg": pgo.window_max_residual_deg, "window_outlier": pgo.window_outlier,
+        "canonical_offset": icp.canonical_offset,
+    }
+    for name, value in arrays.items():
+        group.create_array(name, data=np.asarray(value))
+    cloud = group.create_group("canonical")
+    for name in ("points", "normals", "colours", "counts"):
+        cloud.create_array(name, data=getattr(icp.cloud, name))
+    _write_mesh(group.create_group("mesh"), out.mesh)
+    group.attrs.update({"flag_bits": {str(b): n for b, n in FLAG_NAMES.items()}, "ambiguous": out.ambiguous,
+                        "symmetry_axis": out.symmetry_axis.tolist(),
+                        "pgo": {"initial_error": pgo.initial_error, "final_error": pgo.final_error,
+                                "iterations": pgo.iterations, "seconds": pgo.seconds},
+                        "icp_seconds": icp.seconds})
+
+
+def _write_mesh(group: zarr.Group, mesh: ObjectMesh) -> None:
+    group.create_array("vertices", data=mesh.vertices)
+    group.create_array("faces", data=mesh.faces)
+    group.create_array("vertex_normals", data=mesh.vertex_normals)
+    group.attrs.update({"frame": "canonical", **mesh.meta})
+
+
+def _evaluate(capture: Capture, out: TrackingOutputs) -> dict[str, float]:
+    gt = capture.group["gt"]["object_to_world"][:]
+    metrics: dict[str, float] = {}
+    for name, poses in (("pgo", out.pgo.object_to_world), ("icp", out.icp.object_to_world)):
+        err = trajectory_errors(poses, gt)
+        metrics[f"{name}_rotation_err_deg_median"] = float(np.median(err["rotation_deg"]))
+        metrics[f"{name}_translation_err_mm_median"] = float(1000 * np.median(err["translation_m"]))
+    if len(out.icp.cloud):
+        sa = surface_accuracy_m(out.icp.cloud.points, canonical_gt_mesh(capture))
+        metrics["surface_accuracy_mm_median"] = float(1000 * np.median(sa))
+    return metrics
+
+
+def track_capture(capture: str | Capture, assets: AssetStore, captures: CaptureStore | None = None, *,
+                  from_gt_noise: NoiseModel | None = None, config: TrackConfig | None = None,
+                  run_id: str | None = None, progress: bool = False) -> dict[str, Any]:
+    """Run the tracking stage on one capture; results land in a new asset run.
+
+    capture: a capture id (then ``captures`` is required) or an opened Capture. from_gt_noise:
+    None = read HOST outputs from the latest run with host/; a NoiseModel = synthesise them from
+    the capture's ground truth with that noise (written as the new run's host/ too).
+    """
+    config = config or TrackConfig()
+    if isinstance(capture, str):
+        if captures is None:
+            raise TrackingInputError(f"capture {capture!r}: pass the CaptureStore to open it by id")
+        try:
+            capture = captures.open(capture)
+        except CaptureError as exc:
+            raise TrackingInputError(f"track: capture {capture!r}: {exc}") from exc
+    cid = capture.capture_id
+    if from_gt_noise is not None:
+        windows, _ = window_predictions_from_gt(_gt_poses(capture), from_gt_noise, config.window_size,
+                                                config.stride)
+        source_label, source_attrs = "gt_noise", {"noise": from_gt_noise.to_attrs()}
+    else:
+        host_run = latest_host_run(assets, cid)
+        where = f"capture {cid!r} run {host_run.run_id!r} host/"
+        windows, dense = read_host_predictions(host_run.read_stage(HOST_STAGE), where)
+        source_label, source_attrs = "host", {"host_run": host_run.run_id}
+    if windows.n_frames != capture.n_frames:
+        raise TrackingInputError(f"capture {cid!r}: predictions cover {windows.n_frames} frames, the capture "
+                                 f"has {capture.n_frames}")
+    config_hash = config.hash(capture.content_hash, source_label, source_attrs)
+    run = assets.create_run(cid, run_id, config_hash=config_hash,
+                            extra_attrs={"track_source": source_label, **source_attrs})
+    if from_gt_noise is not None:
+        # The stand-in predictions become this run's host/ (HOST's layout), streamed frame by frame,
+        # and are read back from there: the same path as real HOST outputs, and nothing big in memory.
+        with run.write_stage(HOST_STAGE, config_hash=config_hash) as group:
+            write_host_predictions(group, windows, GroundTruthObservations(capture, from_gt_noise, with_colours=False),
+                                   stride=config.stride)
+            group.attrs["source"] = "gt_noise"
+        windows, dense = read_host_predictions(run.read_stage(HOST_STAGE), f"capture {cid!r} run {run.run_id!r} host/")
+    source = ImageColours(dense, capture)
+    outputs = run_tracking(windows, source, config, progress=progress)
+    with run.write_stage(TRACK_STAGE, config_hash=config_hash) as group:
+        write_track_group(group, outputs, windows)
+        group.attrs.update({"config": config.to_attrs(), "source": source_label, **source_attrs})
+    with run.write_stage(EXPORT_STAGE, config_hash=config_hash) as group:
+        _write_mesh(group.create_group("object_mesh"), outputs.mesh)
+        ply = None
+        if len(outputs.mesh.vertices):  # an empty TSDF (too few observations) has no PLY to write
+            tmp = write_ply(outputs.mesh, files_dir(run) / f".tmp-{MESH_PLY}")
+            ply = tmp.replace(tmp.with_name(MESH_PLY))
+            group.attrs["files"] = {"object_mesh": str(ply.relative_to(run.path.parent))}
+        else:
+            group.attrs["empty_reason"] = outputs.mesh.meta.get("empty_reason", "no vertices")
+    icp = outputs.icp
+    summary: dict[str, Any] = {
+        "capture_id": cid, "run_id": run.run_id, "source": source_label, "n_frames": int(windows.n_frames),
+        "frames_per_second": outputs.frames_per_second,
+        "pgo_outlier_windows": int(outputs.pgo.window_outlier.sum()),
+        "icp_rejected_frames": int(icp.flagged(FLAG_REJECTED).sum()),
+        "degenerate_frames": int(icp.flagged(FLAG_DEGENERATE).sum()),
+        "ambiguous": outputs.ambiguous, "icp_fitness_median": float(np.nanmedian(icp.fitness)),
+        "cloud_points": len(icp.cloud), "mesh_vertices": int(len(outputs.mesh.vertices)),
+        "mesh_faces": int(len(outputs.mesh.faces)), "mesh_ply": str(ply) if ply else "(empty mesh)",
+    }
+    metrics = {k: v for k, v in summary.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    if capture.has_ground_truth:
+        evaluation = _evaluate(capture, outputs)
+        summary.update(evaluation)
+        metrics.update(evaluation)
+    run.set_metrics({f"track.{k}": v for k, v in metrics.items()})
+    return summary
+
+
+def _gt_poses(capture: Capture) -> np.ndarray:
+    if not capture.has_ground_truth or "object_to_world" not in capture.group["gt"]:
+        raise TrackingInputError(f"capture {capture.capture_id!r}: from_gt_noise needs gt/object_to_world "
+                                 "(a synthetic capture)")
+    return capture.group["gt"]["object_to_world"][:]
