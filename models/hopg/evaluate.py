@@ -1,0 +1,68 @@
+"""Figures of a rigid fit: pose errors, held-out PSNR, albedo PSNR against ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .fields import BackgroundField, ObjectField
+from .losses import psnr
+from .render import Backend
+from .scene import render_reflectance, render_rigid_frame
+
+
+def pose_errors(estimated: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame rotation error (degrees) and translation error (millimetres).
+
+    Args:
+        estimated, truth: object_to_world poses. [F, 4, 4]
+    """
+    rel = np.einsum("fji,fjk->fik", estimated[:, :3, :3], truth[:, :3, :3])
+    cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+    return np.degrees(np.arccos(cos)), 1000 * np.linalg.norm(estimated[:, :3, 3] - truth[:, :3, 3], axis=1)
+
+
+@torch.no_grad()
+def heldout_psnr(obj: ObjectField, background: BackgroundField | None, images: Tensor, world_to_cam: Tensor,
+                 K: Tensor, views: list[int], backend: Backend = "auto") -> float:
+    """PSNR (dB) of rendered vs captured display images over all frames and ``views``.
+
+    Args:
+        images: Captured frames in [0, 1]. [F, V, H, W, 3]
+    """
+    H, W = images.shape[2:4]
+    preds, targets = [], []
+    for f in range(images.shape[0]):
+        preds.append(render_rigid_frame(obj, background, f, world_to_cam[views], K[views], W, H, backend).image)
+        targets.append(images[f, views])
+    return psnr(torch.stack(preds), torch.stack(targets))
+
+
+def _scale_aligned(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """pred scaled per channel by least squares onto target inside mask (albedo vs light scale)."""
+    p = pred[mask]
+    t = target[mask]
+    scale = (p * t).sum(0) / (p * p).sum(0).clamp_min(1e-12)
+    return pred * scale
+
+
+@torch.no_grad()
+def albedo_psnr(obj: ObjectField, albedo: Tensor, masks: Tensor, world_to_cam: Tensor, K: Tensor,
+                views: list[int], backend: Backend = "auto") -> dict[str, float]:
+    """PSNR of the rendered reflectance against ground-truth linear albedo, on object pixels.
+
+    Albedo and light trade a global factor per channel, so besides the raw PSNR we report
+    ``aligned``: after the least-squares per-channel scale over all masked pixels.
+
+    Args:
+        albedo: Ground-truth linear albedo in [0, 1]. [F, V, H, W, 3]
+        masks: Object pixels. [F, V, H, W] bool
+    """
+    H, W = albedo.shape[2:4]
+    preds = torch.stack([render_reflectance(obj, f, world_to_cam[views], K[views], W, H, backend).color
+                         for f in range(albedo.shape[0])])
+    target = albedo[:, views]
+    mask = masks[:, views]
+    return {"raw": psnr(preds.clamp(0, 1), target, mask),
+            "aligned": psnr(_scale_aligned(preds, target, mask).clamp(0, 1), target, mask)}

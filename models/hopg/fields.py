@@ -1,0 +1,185 @@
+"""Rigid 2D Gaussian fields: the object (canonical splats + per-frame poses) and the background.
+
+Surfel convention (as the renderer): the quaternion's local x/y are the tangent axes, local z
+the normal. Object splats carry label 3, background splats label 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .appearance import Appearance, DecomposedAppearance, SHColourAppearance, ShadingInputs, logit
+from .rigid import frame_from_normals, matrix_to_quat, quat_multiply, quat_to_matrix, se3_exp
+from .sh import fibonacci_sphere
+
+OBJECT_LABEL, BACKGROUND_LABEL = 3, 0
+
+
+@dataclass
+class Splats:
+    """World-frame splats of one frame, ready for ``render``.
+
+    Attributes: means [N, 3], quats [N, 4] wxyz, scales [N, 2], opacities [N],
+    colors [V, N, 3] linear, labels [N] int64.
+    """
+
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    colors: Tensor
+    labels: Tensor
+
+    @staticmethod
+    def cat(parts: list["Splats"]) -> "Splats":
+        return Splats(*(torch.cat([getattr(p, f) for p in parts], dim=1 if f == "colors" else 0)
+                        for f in ("means", "quats", "scales", "opacities", "colors", "labels")))
+
+
+def nearest_neighbour_spacing(points: Tensor, k: int = 3, chunk: int = 4096) -> Tensor:
+    """Mean distance to the k nearest other points. [N] (points [N, 3])"""
+    out = []
+    for i in range(0, len(points), chunk):
+        d = torch.cdist(points[i:i + chunk], points)
+        out.append(d.topk(k + 1, largest=False).values[:, 1:].mean(-1))
+    return torch.cat(out)
+
+
+class ObjectField(nn.Module):
+    """Canonical object Gaussians + per-frame rigid pose refinement.
+
+    The pose of frame f is ``T_f = T0_f @ exp(xi_f)``, xi_f = (pose_rotation_f, pose_translation_f):
+    a right-multiplied se(3) delta, so the refinement rotates about the object's own origin.
+
+    Args:
+        points: Canonical point cloud. [N, 3]
+        normals: Canonical normals (become the surfels' z axes). [N, 3]
+        colours: Linear colours in (0, 1) -> initial albedo / SH DC. [N, 3]
+        initial_poses: Given or tracked object_to_world poses. [F, 4, 4] float64
+        appearance: "decomposed" (HOPG) or "baseline" (3DGS SH colour).
+        sh_degree: Transfer/light degree for "decomposed", colour degree for "baseline".
+        scale_factor: Initial tangent sigma as a multiple of the point spacing.
+    """
+
+    def __init__(self, points: Tensor, normals: Tensor, colours: Tensor, initial_poses: Tensor,
+                 appearance: str = "decomposed", sh_degree: int | None = None, scale_factor: float = 0.7,
+                 opacity: float = 0.9) -> None:
+        super().__init__()
+        dt, dev = points.dtype, points.device
+        n = len(points)
+        self.means = nn.Parameter(points.clone())
+        self.quats = nn.Parameter(matrix_to_quat(frame_from_normals(normals)))
+        spacing = nearest_neighbour_spacing(points).clamp_min(1e-5)
+        self.log_scales = nn.Parameter(torch.log(scale_factor * spacing)[:, None].expand(n, 2).clone())
+        self.opacity_logit = nn.Parameter(torch.full((n,), float(logit(torch.tensor(opacity))), dtype=dt, device=dev))
+        self.register_buffer("initial_poses", initial_poses.to(torch.float64).clone())
+        self.pose_rotation = nn.Parameter(torch.zeros(len(initial_poses), 3, dtype=dt, device=dev))
+        self.pose_translation = nn.Parameter(torch.zeros(len(initial_poses), 3, dtype=dt, device=dev))
+        if appearance == "decomposed":
+            self.appearance: Appearance = DecomposedAppearance(colours, sh_degree=sh_degree or 2)
+        elif appearance == "baseline":
+            self.appearance = SHColourAppearance(colours, sh_degree=3 if sh_degree is None else sh_degree)
+        else:
+            raise ValueError(f"appearance must be 'decomposed' or 'baseline', got {appearance!r}")
+
+    @property
+    def num_gaussians(self) -> int:
+        return self.means.shape[0]
+
+    @property
+    def num_frames(self) -> int:
+        return self.initial_poses.shape[0]
+
+    def scales(self) -> Tensor:
+        """Tangent standard deviations, metres. [N, 2]"""
+        return torch.exp(self.log_scales)
+
+    def opacities(self) -> Tensor:
+        """Opacities in (0, 1). [N]"""
+        return torch.sigmoid(self.opacity_logit)
+
+    def poses(self, frames: Tensor | None = None) -> Tensor:
+        """Refined object_to_world poses (field dtype). [B, 4, 4] (all frames if None)"""
+        if frames is None:
+            frames = torch.arange(self.num_frames, device=self.pose_rotation.device)
+        base = self.initial_poses[frames].to(self.pose_rotation.dtype)
+        xi = torch.cat([self.pose_rotation[frames], self.pose_translation[frames]], dim=-1)
+        return base @ se3_exp(xi)
+
+    def splats(self, frame: int, camera_centres: Tensor) -> Splats:
+        """World-frame splats with per-view colours for one frame."""
+        pose = self.poses(torch.tensor([frame], device=self.pose_rotation.device))[0]
+        R, t = pose[:3, :3], pose[:3, 3]
+        means = self.means @ R.T + t
+        q_local = self.quats / self.quats.norm(dim=-1, keepdim=True)
+        quats = quat_multiply(matrix_to_quat(R)[None].expand_as(q_local), q_local)
+        rotations = R @ quat_to_matrix(q_local)
+        colours = self.appearance(ShadingInputs(means, rotations, R, camera_centres))
+        labels = torch.full((self.num_gaussians,), OBJECT_LABEL, dtype=torch.int64, device=means.device)
+        return Splats(means, quats, self.scales(), self.opacities(), colours, labels)
+
+    def reflectance_splats(self, frame: int, n_views: int) -> Splats:
+        """Splats coloured by the view-independent reflectance (albedo), for albedo renders."""
+        pose = self.poses(torch.tensor([frame], device=self.pose_rotation.device))[0]
+        R, t = pose[:3, :3], pose[:3, 3]
+        q_local = self.quats / self.quats.norm(dim=-1, keepdim=True)
+        quats = quat_multiply(matrix_to_quat(R)[None].expand_as(q_local), q_local)
+        colours = self.appearance.reflectance()[None].expand(n_views, -1, -1)
+        labels = torch.full((self.num_gaussians,), OBJECT_LABEL, dtype=torch.int64, device=self.means.device)
+        return Splats(self.means @ R.T + t, quats, self.scales(), self.opacities(), colours, labels)
+
+    @torch.no_grad()
+    def prune(self, min_opacity: float = 0.05) -> int:
+        """Drop splats with opacity below ``min_opacity``; returns how many were removed.
+
+        Parameters are replaced, so an optimiser must be rebuilt afterwards.
+        """
+        keep = self.opacities() >= min_opacity
+        removed = int((~keep).sum())
+        if removed:
+            for name in ("means", "quats", "log_scales", "opacity_logit"):
+                setattr(self, name, nn.Parameter(getattr(self, name).detach()[keep].clone()))
+            self.appearance.prune(keep)
+        return removed
+
+
+class BackgroundField(nn.Module):
+    """Static background: Gaussians on a large sphere facing its centre, learned colours.
+
+    Args:
+        centre: Sphere centre, world frame. [3]
+        radius: Sphere radius, metres (large against the capture volume).
+        count: Number of splats (Fibonacci spiral).
+        colour: Initial linear colour.
+    """
+
+    def __init__(self, centre: Tensor, radius: float = 10.0, count: int = 2000, colour: float = 0.3,
+                 overlap: float = 0.8) -> None:
+        super().__init__()
+        dt, dev = centre.dtype, centre.device
+        dirs = fibonacci_sphere(count, dtype=dt, device=dev)
+        self.register_buffer("means", centre + radius * dirs)
+        self.register_buffer("quats", matrix_to_quat(frame_from_normals(-dirs)))
+        sigma = overlap * radius * math.sqrt(4 * math.pi / count)
+        self.log_scales = nn.Parameter(torch.full((count, 2), math.log(sigma), dtype=dt, device=dev))
+        self.colour_logit = nn.Parameter(torch.full((count, 3), float(logit(torch.tensor(colour))), dtype=dt, device=dev))
+
+    @property
+    def num_gaussians(self) -> int:
+        return self.means.shape[0]
+
+    def colours(self) -> Tensor:
+        """Linear colours. [N, 3]"""
+        return torch.sigmoid(self.colour_logit)
+
+    def splats(self, n_views: int) -> Splats:
+        """The background's splats (opaque), colours broadcast to V views."""
+        n = self.num_gaussians
+        return Splats(self.means, self.quats, torch.exp(self.log_scales),
+                      torch.full((n,), 0.99, dtype=self.means.dtype, device=self.means.device),
+                      self.colours()[None].expand(n_views, n, 3),
+                      torch.full((n,), BACKGROUND_LABEL, dtype=torch.int64, device=self.means.device))

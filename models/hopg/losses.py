@@ -1,0 +1,190 @@
+"""HOPG losses: photometric (L1, D-SSIM, optional LPIPS), normal-depth consistency, pose smoothness.
+
+Images are [V, H, W, 3] in [0, 1]. Default weights (supplementary B.2): L1 1.0, D-SSIM 0.2,
+LPIPS 2.0 (only when its local weights exist), normal consistency 1.0, smoothness 10.0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+@dataclass
+class LossWeights:
+    """Weights of the HOPG objective (paper supplementary B.2)."""
+
+    l1: float = 1.0
+    dssim: float = 0.2
+    lpips: float = 2.0
+    normal: float = 1.0
+    smooth: float = 10.0
+
+
+def l1_loss(pred: Tensor, target: Tensor) -> Tensor:
+    """Mean absolute error over [V, H, W, C]."""
+    return (pred - target).abs().mean()
+
+
+def _gaussian_window(size: int, sigma: float, channels: int, like: Tensor) -> Tensor:
+    x = torch.arange(size, dtype=like.dtype, device=like.device) - (size - 1) / 2
+    g = torch.exp(-x * x / (2 * sigma * sigma))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
+
+
+def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
+    """Mean SSIM (Gaussian window, constants for range 1) of [V, H, W, C] images."""
+    x = pred.permute(0, 3, 1, 2)
+    y = target.permute(0, 3, 1, 2)
+    c = x.shape[1]
+    w = _gaussian_window(window, sigma, c, x)
+    pad = window // 2
+
+    def blur(t: Tensor) -> Tensor:
+        return F.conv2d(F.pad(t, (pad,) * 4, mode="reflect"), w, groups=c)
+
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx * mx
+    syy = blur(y * y) - my * my
+    sxy = blur(x * y) - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
+    return s.mean()
+
+
+def dssim_loss(pred: Tensor, target: Tensor) -> Tensor:
+    """D-SSIM = (1 - SSIM) / 2."""
+    return (1.0 - ssim(pred, target)) / 2.0
+
+
+class LPIPSUnavailable(RuntimeError):
+    """LPIPS was asked for but the package or its local weights file is missing."""
+
+
+class LPIPSLoss:
+    """LPIPS via the ``lpips`` package with weights loaded from a local file only.
+
+    ``weights_path`` must hold a full ``lpips.LPIPS`` state dict (backbone and linear heads;
+    loaded strictly). Nothing is downloaded: construction fails with :class:`LPIPSUnavailable` when the
+    package or ``weights_path`` is missing; callers decide (and report) whether to go on
+    without it — see :func:`lpips_status`.
+    """
+
+    def __init__(self, weights_path: str | Path, net: str = "vgg") -> None:
+        path = Path(weights_path)
+        if not path.is_file():
+            raise LPIPSUnavailable(f"LPIPS weights file {path} not found (nothing is downloaded)")
+        try:
+            import lpips  # type: ignore[import-not-found]
+        except ImportError as err:
+            raise LPIPSUnavailable("the 'lpips' package is not installed") from err
+        self.model = lpips.LPIPS(net=net, pretrained=False, pnet_rand=True, verbose=False)
+        self.model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True), strict=True)
+        self.model.eval().requires_grad_(False)
+
+    def __call__(self, pred: Tensor, target: Tensor) -> Tensor:
+        """Mean LPIPS of [V, H, W, 3] images in [0, 1]."""
+        self.model.to(pred.device)
+        to = lambda t: t.permute(0, 3, 1, 2) * 2 - 1  # noqa: E731
+        return self.model(to(pred), to(target)).mean()
+
+
+def lpips_status(weights_path: str | Path | None) -> tuple[LPIPSLoss | None, str]:
+    """(loss or None, a one-line reason) for the run's report; never silently skipped."""
+    if weights_path is None:
+        return None, "LPIPS off: no local weights file configured"
+    try:
+        return LPIPSLoss(weights_path), f"LPIPS on ({weights_path})"
+    except LPIPSUnavailable as err:
+        return None, f"LPIPS off: {err}"
+
+
+def depth_normals(depth: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """Camera-frame normals from depth by central finite differences of back-projected points.
+
+    Args:
+        depth: Depth along camera z, 0 = no hit. [V, H, W]
+        K: Intrinsics. [V, 3, 3]
+
+    Returns:
+        (normals [V, H, W, 3] facing the camera, valid [V, H, W] bool: all 4 neighbours hit).
+    """
+    V, H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype, device=depth.device),
+                          torch.arange(W, dtype=depth.dtype, device=depth.device), indexing="ij")
+    fx, fy = K[:, 0, 0, None, None], K[:, 1, 1, None, None]
+    cx, cy = K[:, 0, 2, None, None], K[:, 1, 2, None, None]
+    pts = torch.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], dim=-1)
+    dx = torch.zeros_like(pts)
+    dy = torch.zeros_like(pts)
+    dx[:, :, 1:-1] = pts[:, :, 2:] - pts[:, :, :-2]
+    dy[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
+    n = torch.cross(dx, dy, dim=-1)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = torch.where((n * pts).sum(-1, keepdim=True) > 0, -n, n)
+    hit = depth > 0
+    valid = torch.zeros_like(hit)
+    valid[:, 1:-1, 1:-1] = hit[:, 1:-1, 1:-1] & hit[:, :-2, 1:-1] & hit[:, 2:, 1:-1] & hit[:, 1:-1, :-2] & hit[:, 1:-1, 2:]
+    return n, valid
+
+
+def normal_depth_consistency(normals: Tensor, pgsr_depth: Tensor, alpha: Tensor, K: Tensor,
+                             grazing_cos: float = 0.1, blend: float = 0.2) -> Tensor:
+    """2DGS normal consistency against PGSR depth: mean of w * (1 - n_render . n_depth).
+
+    The weight w is alpha times a soft mask that fades out grazing pixels: it ramps from 0 at
+    ``|cos(n_depth, ray)| = grazing_cos`` to 1 at ``grazing_cos + blend``.
+
+    Args:
+        normals: Rendered camera-frame normals (not renormalised). [V, H, W, 3]
+        pgsr_depth: PGSR depth. [V, H, W]
+        alpha: Accumulated opacity. [V, H, W]
+        K: Intrinsics. [V, 3, 3]
+    """
+    n_depth, valid = depth_normals(pgsr_depth, K)
+    n_render = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    V, H, W = pgsr_depth.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=K.dtype, device=K.device),
+                          torch.arange(W, dtype=K.dtype, device=K.device), indexing="ij")
+    rays = torch.stack([(u - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None],
+                        (v - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None], torch.ones_like(u).expand(V, H, W)], -1)
+    rays = rays / rays.norm(dim=-1, keepdim=True)
+    cos = (n_depth * rays).sum(-1).abs().detach()
+    soft = ((cos - grazing_cos) / blend).clamp(0.0, 1.0)
+    w = alpha.detach() * soft * valid
+    err = 1.0 - (n_render * n_depth).sum(-1)
+    return (w * err).sum() / w.sum().clamp_min(1.0)
+
+
+def pose_smoothness(poses: Tensor) -> Tensor:
+    """Temporal smoothness of consecutive rigid poses: penalise acceleration.
+
+    Rotation: ``||R_{f+1} - R_f R_{f-1}^T R_f||_F^2`` (~ 2 theta^2 of the change in angular
+    velocity); translation: ``||t_{f+1} - 2 t_f + t_{f-1}||^2``. Zero under constant motion.
+
+    Args:
+        poses: Consecutive object_to_world poses. [B, 4, 4] (B < 3 gives 0)
+    """
+    if poses.shape[0] < 3:
+        return poses.new_zeros(())
+    R, t = poses[:, :3, :3], poses[:, :3, 3]
+    predicted = R[1:-1] @ R[:-2].transpose(-1, -2) @ R[1:-1]
+    rot = ((R[2:] - predicted) ** 2).sum((-1, -2))
+    trans = ((t[2:] - 2 * t[1:-1] + t[:-2]) ** 2).sum(-1)
+    return (rot + trans).mean()
+
+
+def psnr(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> float:
+    """PSNR in dB of images in [0, 1]; over ``mask`` [V, H, W] pixels if given."""
+    err = (pred - target) ** 2
+    if mask is not None:
+        m = mask[..., None].expand_as(err)
+        mse = err[m].mean()
+    else:
+        mse = err.mean()
+    return float(-10 * torch.log10(mse.clamp_min(1e-12)))

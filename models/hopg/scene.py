@@ -1,0 +1,57 @@
+"""Rendering a rigid scene (object field + background field) for one frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from torch import Tensor
+
+from .fields import BackgroundField, ObjectField, Splats
+from .render import Backend, RenderOutput, render
+
+#: Display transfer: the captures store sRGB-like gamma-encoded colour (linear^(1/2.2)).
+DISPLAY_GAMMA = 2.2
+
+
+def camera_centres(world_to_cam: Tensor) -> Tensor:
+    """Camera centres in the world, -R^T t. [V, 3] (world_to_cam [V, 4, 4])"""
+    R, t = world_to_cam[:, :3, :3], world_to_cam[:, :3, 3]
+    return -(R.transpose(-1, -2) @ t[..., None])[..., 0]
+
+
+def linear_to_display(linear: Tensor) -> Tensor:
+    """Linear colour -> display colour in [0, 1] (gamma 1/2.2, clamped)."""
+    return linear.clamp(1e-4, 1.0) ** (1.0 / DISPLAY_GAMMA)
+
+
+@dataclass
+class FrameRender:
+    """A rendered frame: the renderer's maps plus the display image [V, H, W, 3]."""
+
+    output: RenderOutput
+    image: Tensor
+
+
+def render_rigid_frame(obj: ObjectField, background: BackgroundField | None, frame: int, world_to_cam: Tensor,
+                       K: Tensor, width: int, height: int, backend: Backend = "auto") -> FrameRender:
+    """Render frame ``frame`` of the object (posed) and the static background in V views.
+
+    Args:
+        world_to_cam: [V, 4, 4]; K: [V, 3, 3] (same dtype/device as the fields).
+    """
+    parts = [obj.splats(frame, camera_centres(world_to_cam))]
+    if background is not None:
+        parts.append(background.splats(len(world_to_cam)))
+    s = Splats.cat(parts)
+    out = render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, world_to_cam, K,
+                 width, height, backend=backend)
+    return FrameRender(out, linear_to_display(out.color))
+
+
+def render_reflectance(obj: ObjectField, frame: int, world_to_cam: Tensor, K: Tensor, width: int, height: int,
+                       backend: Backend = "auto") -> RenderOutput:
+    """Render the object's view-independent reflectance (linear albedo) on black, V views."""
+    s = obj.reflectance_splats(frame, len(world_to_cam))
+    return render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, world_to_cam, K,
+                  width, height, backend=backend)
+

@@ -1,0 +1,82 @@
+"""Fitting the rigid HOPG fields to a small synthetic capture (object only, strong specular).
+
+One capture (21 views: 17 train / 4 held out, 48 px, 5 frames at 30 fps with a 600 deg/s
+peak rotation, so the box turns ~20 deg per frame under the fixed light; seed 17: roughness
+0.19, specular 0.58), one 30-step fit per appearance model from the GT surface sampled to
+points (mid-grey colours) and GT poses perturbed by 3 deg / 5 mm. Only what 30 steps at
+48 px honestly reach is asserted; the benchmark reports the larger runs.
+"""
+
+from __future__ import annotations
+
+
+import numpy as np
+import pytest
+import torch
+
+from tasks.hopg_problem import HELD_OUT, build_problem  # noqa: E402
+
+from models.hopg.evaluate import albedo_psnr, heldout_psnr, pose_errors  # noqa: E402
+from models.hopg.fit import RigidFitConfig, fit_rigid_scene  # noqa: E402
+
+TRAIN = [v for v in range(21) if v not in HELD_OUT]
+STEPS = 30
+RATES = {"pose_rotation": 3e-3, "pose_translation": 5e-4}  # few steps: larger pose steps
+
+
+@pytest.fixture(scope="module")
+def problem(tmp_path_factory):
+    return build_problem(tmp_path_factory.mktemp("hopg_fit"), size=48, frames=5, n_points=1200)
+
+
+def _fit(problem, appearance: str):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the tile renderer is faster single-threaded on a shared 2-core box
+    try:
+        cfg = RigidFitConfig(steps=STEPS, views_per_frame=2, appearance=appearance, learning_rates=RATES,
+                             lr_final_factor=0.3, background_splats=1000, prune_every=12, pose_warmup_steps=6,
+                             backend="tile")
+        return fit_rigid_scene(problem.images, problem.K, problem.world_to_cam, problem.init_poses,
+                               problem.points, problem.normals, problem.colours, TRAIN, cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def fits(problem):
+    return {a: _fit(problem, a) for a in ("decomposed", "baseline")}
+
+
+def _t(a) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a), dtype=torch.float32)
+
+
+def test_refined_poses_move_towards_ground_truth(problem, fits) -> None:
+    rot0, trans0 = pose_errors(problem.init_poses, problem.gt_poses)
+    rot, trans = pose_errors(fits["decomposed"].poses, problem.gt_poses)
+    assert np.median(rot0) == pytest.approx(3.0) and np.median(trans0) == pytest.approx(5.0)
+    assert np.median(rot) < 0.85 * np.median(rot0) and (rot < rot0).all(), rot
+    assert np.median(trans) < 0.85 * np.median(trans0), trans
+
+
+def test_loss_decreases_and_lpips_is_reported_off(fits) -> None:
+    for res in fits.values():
+        assert np.mean(res.losses[-4:]) < 0.6 * np.mean(res.losses[:2])
+        assert res.lpips.startswith("LPIPS off")
+
+
+def test_held_out_views_are_reproduced(problem, fits) -> None:
+    value = heldout_psnr(fits["decomposed"].object_field, fits["decomposed"].background,
+                         _t(problem.images) / 255.0, _t(problem.world_to_cam), _t(problem.K), HELD_OUT, "tile")
+    assert value > 22.0
+
+
+def test_decomposed_albedo_is_no_worse_than_baseline_colours_and_light_is_learned(problem, fits) -> None:
+    # At 30 steps / 48 px the two are within a fraction of a dB (see the report); the issue's
+    # stronger claim (decomposed clearly better) is measured by benchmarks/hopg.py.
+    scores = {a: albedo_psnr(r.object_field, _t(problem.albedo), torch.as_tensor(problem.object_mask),
+                             _t(problem.world_to_cam), _t(problem.K), HELD_OUT, "tile") for a, r in fits.items()}
+    assert scores["decomposed"]["aligned"] > 16.0, scores
+    assert scores["decomposed"]["aligned"] > scores["baseline"]["aligned"] - 0.5, scores
+    env = fits["decomposed"].object_field.appearance.environment.detach()
+    assert env[1:].abs().max() > 0.2  # directional light picked up (initially a constant)

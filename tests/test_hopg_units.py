@@ -1,0 +1,165 @@
+"""Small pieces of HOPG: rigid maps, losses, fields, optimiser, appearance shapes."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from models.hopg.appearance import DecomposedAppearance, SHColourAppearance, ShadingInputs, reflect
+from models.hopg.fields import BackgroundField, ObjectField
+from models.hopg.losses import (dssim_loss, depth_normals, lpips_status, normal_depth_consistency,
+                                pose_smoothness, ssim)
+from models.hopg.optim import TemporalBatches, build_optimizer, default_learning_rates
+from models.hopg.rigid import matrix_to_quat, quat_multiply, quat_to_matrix, rotation_angle, se3_exp, so3_exp
+from models.hopg.sh import fibonacci_sphere
+
+F64 = torch.float64
+
+
+def test_quaternion_matrix_round_trip_and_product() -> None:
+    g = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(50, 4, generator=g, dtype=F64), dim=-1)
+    q = torch.where(q[:, :1] < 0, -q, q)
+    torch.testing.assert_close(matrix_to_quat(quat_to_matrix(q)), q)
+    a, b = q[:25], q[25:]
+    torch.testing.assert_close(quat_to_matrix(quat_multiply(a, b)), quat_to_matrix(a) @ quat_to_matrix(b))
+
+
+def test_se3_exp_matches_matrix_exponential_and_is_smooth_at_zero() -> None:
+    g = torch.Generator().manual_seed(1)
+    xi = torch.randn(10, 6, generator=g, dtype=F64) * 0.7
+    twist = torch.zeros(10, 4, 4, dtype=F64)
+    twist[:, :3, :3] = so3_exp(xi[:, :3]).new_zeros(10, 3, 3)
+    w = xi[:, :3]
+    twist[:, :3, :3] = torch.stack([torch.zeros_like(w[:, 0]), -w[:, 2], w[:, 1], w[:, 2], torch.zeros_like(w[:, 0]),
+                                    -w[:, 0], -w[:, 1], w[:, 0], torch.zeros_like(w[:, 0])], -1).reshape(10, 3, 3)
+    twist[:, :3, 3] = xi[:, 3:]
+    torch.testing.assert_close(se3_exp(xi), torch.linalg.matrix_exp(twist))
+    zero = torch.zeros(1, 6, dtype=F64, requires_grad=True)
+    se3_exp(zero).sum().backward()
+    assert torch.isfinite(zero.grad).all()
+    assert rotation_angle(so3_exp(torch.tensor([0.0, 0.0, 0.5], dtype=F64))).item() == pytest.approx(0.5)
+
+
+def test_pose_smoothness_is_zero_for_constant_velocity_and_positive_otherwise() -> None:
+    # Centre moving on a line while spinning at a constant body angular velocity.
+    spin = so3_exp(torch.tensor([0.05, -0.02, 0.1], dtype=F64))
+    poses = torch.eye(4, dtype=F64).repeat(5, 1, 1)
+    for f in range(5):
+        poses[f, :3, :3] = torch.linalg.matrix_power(spin, f)
+        poses[f, :3, 3] = torch.tensor([0.1, 0.0, 0.5], dtype=F64) + f * torch.tensor([0.003, 0.0, -0.002], dtype=F64)
+    assert pose_smoothness(poses).item() < 1e-20
+    jolted = poses.clone()
+    jolted[2] = jolted[2] @ se3_exp(torch.tensor([[0.02, 0, 0, 0.001, 0, 0]], dtype=F64))[0]
+    assert pose_smoothness(jolted).item() > 1e-5
+
+
+def test_ssim_is_one_for_identical_images_and_dssim_grows_with_noise() -> None:
+    g = torch.Generator().manual_seed(2)
+    img = torch.rand(2, 24, 24, 3, generator=g)
+    assert ssim(img, img).item() == pytest.approx(1.0, abs=1e-5)
+    small = dssim_loss(img + 0.02 * torch.randn(img.shape, generator=g), img)
+    large = dssim_loss(img + 0.2 * torch.randn(img.shape, generator=g), img)
+    assert 0 < small < large
+
+
+def test_depth_normals_of_a_plane_and_consistency_loss_zero_for_matching_normals() -> None:
+    H = W = 16
+    K = torch.tensor([[[20.0, 0, 8], [0, 20.0, 8], [0, 0, 1]]], dtype=F64)
+    n_true = torch.nn.functional.normalize(torch.tensor([0.3, -0.2, -1.0], dtype=F64), dim=0)
+    # Plane n.X = -0.5: depth along each pixel ray.
+    v, u = torch.meshgrid(torch.arange(H, dtype=F64), torch.arange(W, dtype=F64), indexing="ij")
+    rays = torch.stack([(u - 8) / 20, (v - 8) / 20, torch.ones_like(u)], -1)
+    depth = (-0.5 / (rays @ n_true))[None]
+    n, valid = depth_normals(depth, K)
+    assert valid[0, 1:-1, 1:-1].all()
+    torch.testing.assert_close(n[0][valid[0]], n_true.expand(int(valid.sum()), 3), atol=1e-9, rtol=0)
+    rendered = n_true.expand(1, H, W, 3) * 0.7  # not renormalised, like the renderer's
+    alpha = torch.ones(1, H, W, dtype=F64)
+    assert normal_depth_consistency(rendered, depth, alpha, K).item() < 1e-12
+    tilted = torch.nn.functional.normalize(n_true + torch.tensor([0.3, 0, 0], dtype=F64), dim=0).expand(1, H, W, 3)
+    assert normal_depth_consistency(tilted, depth, alpha, K).item() > 0.01
+
+
+def test_lpips_is_reported_off_without_local_weights(tmp_path: Path) -> None:
+    loss, report = lpips_status(None)
+    assert loss is None and report.startswith("LPIPS off")
+    loss, report = lpips_status(tmp_path / "missing.pth")
+    assert loss is None and "not found" in report
+
+
+def test_reflection_about_camera_facing_normal() -> None:
+    w = torch.nn.functional.normalize(torch.tensor([[[1.0, 0.0, 1.0]]]), dim=-1)
+    for n in (torch.tensor([[0.0, 0.0, 1.0]]), torch.tensor([[0.0, 0.0, -1.0]])):
+        r = reflect(w, n)
+        torch.testing.assert_close(r, torch.nn.functional.normalize(torch.tensor([[[-1.0, 0.0, 1.0]]]), dim=-1))
+
+
+def test_appearance_models_give_per_view_colours() -> None:
+    n, v = 30, 4
+    means = 0.05 * fibonacci_sphere(n, torch.float32)
+    rot = quat_to_matrix(torch.nn.functional.normalize(torch.randn(n, 4), dim=-1))
+    inputs = ShadingInputs(means, rot, torch.eye(3), torch.tensor([[0.0, 0, 1], [1, 0, 0], [0, 1, 0], [0, 0, -1]]))
+    for app in (DecomposedAppearance(torch.full((n, 3), 0.5)), SHColourAppearance(torch.full((n, 3), 0.5))):
+        c = app(inputs)
+        assert c.shape == (v, n, 3) and (c >= 0).all()
+        c.sum().backward()
+    base = SHColourAppearance(torch.full((n, 3), 0.4))
+    torch.testing.assert_close(base(inputs), torch.full((v, n, 3), 0.4))
+
+
+def test_object_field_pose_refinement_and_pruning() -> None:
+    n = 100
+    normals = fibonacci_sphere(n, torch.float32)
+    base = torch.eye(4, dtype=F64).repeat(3, 1, 1)
+    base[:, 0, 3] = torch.tensor([0.0, 0.1, 0.2], dtype=F64)
+    obj = ObjectField(0.05 * normals, normals, torch.full((n, 3), 0.5), base)
+    torch.testing.assert_close(obj.poses().double(), base)
+    s = obj.splats(1, torch.tensor([[0.0, 0.0, 1.0]]))
+    torch.testing.assert_close(s.means, 0.05 * normals + torch.tensor([0.1, 0, 0]))
+    # Surfel z axis = the given normal.
+    torch.testing.assert_close(quat_to_matrix(s.quats)[..., 2], normals, atol=1e-6, rtol=0)
+    with torch.no_grad():
+        obj.pose_rotation[2] = torch.tensor([0.0, 0.0, math.pi / 2])
+        obj.opacity_logit[:10] = -10.0
+    R = obj.poses()[2, :3, :3]
+    torch.testing.assert_close(R, torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), atol=1e-6, rtol=0)
+    assert obj.prune(0.05) == 10 and obj.num_gaussians == 90
+    assert obj.appearance.num_gaussians == 90
+
+
+def test_background_sphere_faces_inward_and_is_label_zero() -> None:
+    bg = BackgroundField(torch.zeros(3), radius=5.0, count=300)
+    s = bg.splats(2)
+    assert s.colors.shape == (2, 300, 3) and (s.labels == 0).all()
+    torch.testing.assert_close(s.means.norm(dim=-1), torch.full((300,), 5.0))
+    inward = -(s.means / 5.0)
+    torch.testing.assert_close(quat_to_matrix(s.quats)[..., 2], inward, atol=1e-6, rtol=0)
+
+
+def test_optimizer_has_one_group_per_parameter_kind_with_its_rate() -> None:
+    normals = fibonacci_sphere(20, torch.float32)
+    obj = ObjectField(normals, normals, torch.full((20, 3), 0.5), torch.eye(4, dtype=F64)[None])
+    opt = build_optimizer({"object": obj, "bg": BackgroundField(torch.zeros(3), count=10)}, {"means": 1e-6})
+    rates = {g["name"]: g["lr"] for g in opt.param_groups}
+    assert rates["means"] == 1e-6
+    assert rates["pose_rotation"] == default_learning_rates()["pose_rotation"]
+    assert {"specular_mlp", "environment", "transfer", "colour_logit", "pose_translation"} <= set(rates)
+    n_params = sum(len(g["params"]) for g in opt.param_groups)
+    assert n_params == len(list(obj.parameters())) + 2
+    frozen = build_optimizer({"object": obj}, frozen=("pose_rotation", "pose_translation"))
+    assert "pose_rotation" not in {g["name"] for g in frozen.param_groups}
+
+
+def test_temporal_batches_are_five_consecutive_frames() -> None:
+    batches = TemporalBatches(12, 5, seed=0)
+    seen = set()
+    for _ in range(50):
+        b = batches.sample()
+        assert len(b) == 5 and b == list(range(b[0], b[0] + 5)) and 0 <= b[0] <= 7
+        seen.add(b[0])
+    assert len(seen) > 3
+    assert TemporalBatches(3, 5).sample() == [0, 1, 2]
