@@ -111,7 +111,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="small sizes, print only")
     args = parser.parse_args()
     cases = ([(21, 20, (128, 128)), (6, 20, (256, 256))] if args.quick else
-             [(21, 60, (128, 128)), (21, 30, (512, 512)), (6, 30, (1280, 720))])
+             [(21, 150, (128, 128)), (21, 60, (512, 512)), (6, 60, (1280, 720))])
     repeats = 2 if args.quick else 3
     work = Path(tempfile.mkdtemp(prefix="hostpg-bench-"))
     try:

@@ -34,7 +34,9 @@ def machine() -> str:
             gpu = f", GPU {torch.cuda.get_device_name(0)}"
     except ImportError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores{mem}{gpu}, Python {platform.python_version()}"
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (f"{cpu}, {os.cpu_count()} cores{mem}{gpu}, Python {platform.python_version()}, "
+            f"load average {load:.1f} when the run ended")
 
 
 def markdown_table(header: list[str], rows: list[list[str]]) -> str:
