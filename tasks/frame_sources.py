@@ -73,6 +73,12 @@ class VideoSource:
             self._probed = None
 
     def frames(self, n_frames: int) -> Iterator[np.ndarray]:
+        """RGB frames [H, W, 3] uint8."""
+        for bgr in self.bgr_frames(n_frames):
+            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def bgr_frames(self, n_frames: int) -> Iterator[np.ndarray]:
+        """Frames as OpenCV decodes them (BGR), so a caller can convert into its own buffer."""
         if self._probed is not None:
             cap, first = self._probed
             self._probed = None
@@ -87,7 +93,7 @@ class VideoSource:
                     if not ok or frame is None:
                         raise SourceError(f"{self.path}: truncated video: decoding stopped at frame "
                                           f"{index} of {n_frames}")
-                yield cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+                yield frame
         finally:
             cap.release()
 
@@ -112,23 +118,28 @@ class ImageFolderSource:
             raise SourceError(f"{folder}: frames missing from the sequence: {shown}")
         self.paths = [numbered[i] for i in range(len(numbered))]
 
-    def _read(self, path: Path) -> np.ndarray:
+    def _read_bgr(self, path: Path) -> np.ndarray:
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             raise SourceError(f"{path}: unreadable image")
-        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        return image
 
     def close(self) -> None:
         """Nothing held between probe and stream (images are opened one by one)."""
 
     def probe(self) -> SourceInfo:
-        height, width = self._read(self.paths[0]).shape[:2]
+        height, width = self._read_bgr(self.paths[0]).shape[:2]
         return SourceInfo(len(self.paths), width, height, None)
 
     def frames(self, n_frames: int) -> Iterator[np.ndarray]:
+        """RGB frames [H, W, 3] uint8."""
+        for bgr in self.bgr_frames(n_frames):
+            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def bgr_frames(self, n_frames: int) -> Iterator[np.ndarray]:
         first = None
         for path in self.paths[:n_frames]:
-            image = self._read(path)
+            image = self._read_bgr(path)
             if first is None:
                 first = image.shape
             elif image.shape != first:

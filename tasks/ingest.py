@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import cv2
 import numpy as np
 
 from storage.calibration import read_calibration
@@ -156,9 +157,16 @@ def _plan(landing: Path, capture_id: str | None, trim: bool, fps: float | None,
 def _decode_frames(plan: IngestPlan, out: "queue.Queue", stop: threading.Event) -> None:
     """Producer: put [V, H, W, 3] frames (or the exception that ended decoding) on ``out``."""
     try:
-        streams = [s.frames(plan.n_frames) for s in plan.sources]
+        streams = [s.bgr_frames(plan.n_frames) for s in plan.sources]
+        shape = (len(streams), plan.height, plan.width, 3)
         for _ in range(plan.n_frames):
-            frame = np.stack([next(st) for st in streams])
+            frame = np.empty(shape, np.uint8)  # converted in place: no stacking copy
+            for v, stream in enumerate(streams):
+                bgr = next(stream)
+                if bgr.shape != shape[1:]:
+                    raise SourceError(f"{plan.sources[v]}: a frame is {bgr.shape[1]}x{bgr.shape[0]}, "
+                                      f"the capture is {plan.width}x{plan.height}")
+                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=frame[v])
             while not stop.is_set():
                 try:
                     out.put(frame, timeout=0.1)
