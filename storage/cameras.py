@@ -8,9 +8,28 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 ROTATION_TOLERANCE = 1e-6
+
+
+def pixel_rays(K: np.ndarray, dist: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Rays (x, y, 1) in the camera frame through every pixel centre, row-major: [H*W, 3].
+
+    Distortion is undone (OpenCV's iterative undistortPoints), so depth d along a ray gives the
+    camera point d * ray and renderers can cast through the true pixel centres.
+    """
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pix = np.stack([u.ravel(), v.ravel()], axis=1)
+    rays = np.ones((len(pix), 3))
+    if np.any(np.asarray(dist) != 0):
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        rays[:, :2] = cv2.undistortPoints(pix[:, None], K, np.asarray(dist, np.float64), criteria=criteria)[:, 0]
+    else:
+        Kinv = np.linalg.inv(K)
+        rays[:, :2] = pix @ Kinv[:2, :2].T + Kinv[:2, 2]
+    return rays
 
 
 class CalibrationError(ValueError):

@@ -19,11 +19,11 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
-import cv2
 import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from storage.cameras import pixel_rays
 from tasks.fusion import CanonicalModel, FusionConfig, voxel_average
 from tasks.tracking_types import (FLAG_DEGENERATE, FLAG_NO_POINTS, FLAG_REJECTED, DepthCameras,
                                   FrameObservation, IcpResult, ObservationSource)
@@ -80,18 +80,8 @@ class FramePoints:
 def camera_rays(cameras: DepthCameras) -> np.ndarray:
     """Undistorted normalised rays (x, y, 1) of every pixel centre: [V, h, w, 3]."""
     h, w = cameras.height, cameras.width
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    pix = np.stack([u.ravel(), v.ravel()], axis=1)
-    rays = np.ones((cameras.n_views, h * w, 3))
-    for i in range(cameras.n_views):
-        if np.any(cameras.dist[i] != 0):
-            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-            rays[i, :, :2] = cv2.undistortPoints(pix[:, None], cameras.K[i], cameras.dist[i],
-                                                 criteria=criteria)[:, 0]
-        else:
-            Kinv = np.linalg.inv(cameras.K[i])
-            rays[i, :, :2] = pix @ Kinv[:2, :2].T + Kinv[:2, 2]
-    return rays.reshape(cameras.n_views, h, w, 3)
+    return np.stack([pixel_rays(cameras.K[i], cameras.dist[i], w, h) for i in range(cameras.n_views)]
+                    ).reshape(cameras.n_views, h, w, 3)
 
 
 def unproject(obs: FrameObservation, cameras: DepthCameras, rays: np.ndarray, config: IcpConfig) -> FramePoints:

@@ -12,11 +12,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import open3d as o3d
 
-from storage.cameras import CameraRig
+from storage.cameras import CameraRig, pixel_rays
 
 BACKGROUND, LEFT_HAND, RIGHT_HAND, OBJECT = 0, 1, 2, 3
 SHADOW_EPS_M = 2e-4
@@ -74,16 +73,7 @@ class Lighting:
 def camera_rays(rig: CameraRig, view: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit ray directions in the camera frame [H*W, 3] through each pixel centre (undistorted),
     and their z components (to turn ray length into depth)."""
-    W, H = int(rig.width[view]), int(rig.height[view])
-    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    pix = np.stack([u.ravel(), v.ravel()], axis=1)
-    if np.any(rig.dist[view] != 0):
-        norm = cv2.undistortPoints(pix[:, None], rig.K[view], rig.dist[view],
-                                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10))[:, 0]
-    else:
-        Kinv = np.linalg.inv(rig.K[view])
-        norm = (pix @ Kinv[:2, :2].T) + Kinv[:2, 2]
-    d = np.concatenate([norm, np.ones((len(norm), 1))], axis=1)
+    d = pixel_rays(rig.K[view], rig.dist[view], int(rig.width[view]), int(rig.height[view]))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return d, d[:, 2].copy()
 
