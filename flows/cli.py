@@ -208,6 +208,82 @@ def track(
 
 
 @app.command()
+def train(
+    preset: Annotated[str, typer.Option("--config", help="HOST preset (tiny | paper).")] = "tiny",
+    seeds: Annotated[str, typer.Option(help="Training capture seeds, e.g. 1000-1039 (synthesised if missing).")] = "1000-1039",
+    val_seeds: Annotated[str, typer.Option(help="Validation capture seeds (never trained on).")] = "9000-9001",
+    prefix: Annotated[str, typer.Option(help="Training capture ids are <prefix>-s<seed>.")] = "synth-train",
+    val_prefix: Annotated[str, typer.Option(help="Validation capture ids are <val-prefix>-s<seed>.")] = "synth-val",
+    steps: Annotated[int, typer.Option(help="Optimiser steps.")] = 4000,
+    lr: Annotated[float, typer.Option(help="Base learning rate (heads x5).")] = 1e-3,
+    warmup: Annotated[int, typer.Option(help="Linear warm-up steps.")] = 200,
+    geometry_warmup: Annotated[int, typer.Option(help="Steps with lambda_obj = lambda_hand = 0.")] = 300,
+    batch_size: Annotated[int, typer.Option(help="Chunks per step.")] = 1,
+    max_views: Annotated[int, typer.Option(help="Views per chunk are drawn from 4..max-views.")] = 6,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation and sampling.")] = 0,
+    out: Annotated[Optional[Path], typer.Option(help="Run folder (default: HOSTPG_HOME/training/<preset>).")] = None,
+    init: Annotated[Optional[Path], typer.Option(help="Start from this checkpoint (fine-tuning).")] = None,
+    device: Annotated[Optional[str], typer.Option(help="cpu | cuda (default: settings).")] = None,
+    synth_views: Annotated[int, typer.Option(help="Cameras of captures synthesised for training.")] = 21,
+    synth_frames: Annotated[int, typer.Option(help="Frames of captures synthesised for training.")] = 30,
+    synth_size: Annotated[int, typer.Option(help="Image side of captures synthesised for training.")] = 128,
+) -> None:
+    """Train HOST on synthetic captures; resumes from OUT/last.pt; writes OUT/model.pt; logs to MLflow."""
+    from models.host.data import SamplerConfig
+    from models.host.train import TrainConfig
+    from storage.capture_store import CaptureStore
+    from tasks.host_training import SynthSpec, parse_seeds, run_training, synthetic_captures
+
+    settings = _settings()
+    try:
+        train_seeds, valid_seeds = parse_seeds(seeds), parse_seeds(val_seeds)
+    except ValueError as exc:
+        _fail(str(exc))
+    overlap = sorted(set(train_seeds) & set(valid_seeds)) if prefix == val_prefix else []
+    if overlap:
+        _fail(f"validation seeds {overlap} are also training seeds")
+    store = CaptureStore(settings.captures_dir)
+    spec = SynthSpec(views=synth_views, frames=synth_frames, size=synth_size)
+    train_ids = synthetic_captures(store, train_seeds, prefix, spec)
+    val_ids = synthetic_captures(store, valid_seeds, val_prefix, spec)
+    config = TrainConfig(preset=preset, steps=steps, lr=lr, warmup_steps=warmup, geometry_warmup_steps=geometry_warmup,
+                         batch_size=batch_size, seed=seed, sampler=SamplerConfig(max_views=max_views))
+    out = out or settings.home / "training" / preset
+    result = run_training(config, train_ids, val_ids, out, settings=settings, device=device,
+                          progress=sys.stderr.isatty(), init_checkpoint=init)
+    last = result.history[-1] if result.history else {}
+    typer.echo(f"trained {result.steps} steps in {result.wall_s / 60:.1f} min -> {out / 'model.pt'}; "
+               f"last loss {last.get('total', float('nan')):.4f}, val {last.get('val_total', float('nan')):.4f}")
+
+
+@app.command()
+def infer(
+    capture_id: Annotated[str, typer.Argument(help="Capture id (see `hostpg ls`).")],
+    model: Annotated[Optional[Path], typer.Option(help="HOST checkpoint (default: the shipped tiny model).")] = None,
+    window: Annotated[int, typer.Option(help="Frames per window.")] = 5,
+    stride: Annotated[int, typer.Option(help="Frames between window starts.")] = 1,
+    batch: Annotated[int, typer.Option(help="Windows per forward pass.")] = 2,
+    device: Annotated[Optional[str], typer.Option(help="cpu | cuda (default: settings).")] = None,
+) -> None:
+    """HOST over the whole capture in sliding windows; writes host/ of a new asset run."""
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureStore
+    from tasks.host_inference import InferenceConfig, InferenceError, infer_capture
+    from tasks.tracking_types import TrackingInputError
+
+    settings = _settings()
+    try:
+        summary = infer_capture(capture_id, AssetStore(settings.assets_dir), CaptureStore(settings.captures_dir),
+                                model=model, config=InferenceConfig(window=window, stride=stride, batch_windows=batch),
+                                device=device or settings.torch_device, progress=sys.stderr.isatty())
+    except (InferenceError, TrackingInputError) as exc:
+        _fail(str(exc))
+    typer.echo(f"host {capture_id}: {summary['windows']} windows of {summary['window']} frames over "
+               f"{summary['n_frames']} frames x {summary['n_views']} views in {summary['seconds']:.1f} s "
+               f"-> {summary['run_path']}/host")
+
+
+@app.command()
 def synth(
     capture_id: Annotated[Optional[str], typer.Option("--id", help="Capture id (default: synth-<object>-s<seed>).")] = None,
     views: Annotated[int, typer.Option(help="Cameras on the 360-degree ring.")] = 21,

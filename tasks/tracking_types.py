@@ -268,14 +268,27 @@ class ObjectMesh:
 # ---- host/ subgroup I/O ---------------------------------------------------------------------
 
 
-def write_host_predictions(group: zarr.Group, windows: WindowPredictions, observations: ObservationSource,
-                           stride: int = 1) -> None:
-    """Write the ``host/`` layout above (HOST inference and the GT-noise path both use it)."""
-    cams = observations.cameras
-    N, V, h, w = (windows.n_frames, cams.n_views, cams.height, cams.width)
-    group.attrs.update({"window_size": windows.window_size, "stride": int(stride), "n_frames": N,
+def create_host_group(group: zarr.Group, cameras: DepthCameras, n_frames: int, window_size: int,
+                      stride: int = 1) -> tuple[zarr.Array, zarr.Array]:
+    """Attributes, cameras and the empty dense arrays of the ``host/`` layout above.
+
+    Returns (object_mask_prob, depth), each (N, V, h, w) with one frame per chunk, for the
+    caller to fill frame by frame (so no writer ever holds all frames).
+    """
+    N, V, h, w = n_frames, cameras.n_views, cameras.height, cameras.width
+    group.attrs.update({"window_size": int(window_size), "stride": int(stride), "n_frames": N,
                         "n_views": V, "depth_height": h, "depth_width": w,
                         "rotation_convention": ROTATION_CONVENTION})
+    group.create_array("K", data=cameras.K)
+    group.create_array("dist", data=cameras.dist)
+    group.create_array("world_to_cam", data=cameras.world_to_cam)
+    masks = group.create_array("object_mask_prob", shape=(N, V, h, w), chunks=(1, V, h, w), dtype="float32")
+    depth = group.create_array("depth", shape=(N, V, h, w), chunks=(1, V, h, w), dtype="float32")
+    return masks, depth
+
+
+def write_host_windows(group: zarr.Group, windows: WindowPredictions) -> None:
+    """The per-window object kinematics of the ``host/`` layout."""
     group.create_array("window_starts", data=windows.window_starts)
     group.create_array("rotations", data=windows.rotations)
     group.create_array("translations", data=windows.translations)
@@ -283,12 +296,14 @@ def write_host_predictions(group: zarr.Group, windows: WindowPredictions, observ
         group.create_array("rotation_conf", data=windows.rotation_conf.astype(np.float32))
     if windows.translation_conf is not None:
         group.create_array("translation_conf", data=windows.translation_conf.astype(np.float32))
-    group.create_array("K", data=cams.K)
-    group.create_array("dist", data=cams.dist)
-    group.create_array("world_to_cam", data=cams.world_to_cam)
-    masks = group.create_array("object_mask_prob", shape=(N, V, h, w), chunks=(1, V, h, w), dtype="float32")
-    depth = group.create_array("depth", shape=(N, V, h, w), chunks=(1, V, h, w), dtype="float32")
-    for f in range(N):
+
+
+def write_host_predictions(group: zarr.Group, windows: WindowPredictions, observations: ObservationSource,
+                           stride: int = 1) -> None:
+    """Write the ``host/`` layout above from window predictions and per-frame observations."""
+    masks, depth = create_host_group(group, observations.cameras, windows.n_frames, windows.window_size, stride)
+    write_host_windows(group, windows)
+    for f in range(windows.n_frames):
         obs = observations.frame(f)
         masks[f] = obs.mask_prob
         depth[f] = obs.depth

@@ -77,6 +77,25 @@ def test_mask_cross_entropy_by_hand() -> None:
     assert math.isclose(got.terms["mask"].item(), expected, rel_tol=1e-6)
 
 
+def rot_x(angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def test_object_rotation_target_is_the_world_frame_relative_rotation() -> None:
+    """With rotations that do not commute, the target is R_f R_0^T (world frame), not R_0^T R_f."""
+    R0, R1 = rot_x(0.9), rot_z(0.6) @ rot_x(0.9)  # frame 1 = frame 0 turned 0.6 rad about world z
+    pose = torch.eye(4).repeat(1, 2, 1, 1)
+    pose[0, 0, :3, :3], pose[0, 1, :3, :3] = R0, R1
+    world = torch.stack([matrix_to_rotation_6d(torch.eye(3)), matrix_to_rotation_6d(rot_z(0.6))])[None]
+    body = torch.stack([matrix_to_rotation_6d(torch.eye(3)), matrix_to_rotation_6d(R0.T @ R1)])[None]
+    loss = HOSTLoss(hands=HANDS)
+    assert loss(output(object_rot6d=world), HOSTTargets(object_to_world=pose)).terms["obj_rot"].item() < 1e-5
+    expected = geodesic_distance(R0.T @ R1, rot_z(0.6)).item() / 2
+    got = loss(output(object_rot6d=body), HOSTTargets(object_to_world=pose)).terms["obj_rot"].item()
+    assert expected > 0.1 and math.isclose(got, expected, rel_tol=1e-4)
+
+
 def test_object_loss_by_hand() -> None:
     pose = torch.eye(4).repeat(1, 2, 1, 1)
     pose[0, 0, :3, :3], pose[0, 1, :3, :3] = rot_z(0.3), rot_z(0.8)  # relative rotation of frame 1: 0.5

@@ -51,6 +51,9 @@ class HOSTConfig:
     """Fusion width of the DPT decoders."""
     dpt_out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
     """Per-tap projection widths of the DPT decoders."""
+    dpt_shared: bool = False
+    """One DPT decoder for depth, points and segmentation (a third of the cost) instead of VGGT's
+    one per output; VGGT weights load only into separate heads."""
     dpt_chunk_images: int = 8
     """Images decoded at once by each DPT head (bounds activation memory at inference)."""
     patch_embed: PatchEmbedKind = "dinov2"
@@ -148,10 +151,13 @@ PRESETS: dict[str, HOSTConfig] = {
     # DINOv2 ViT-L/14 (4 registers), C = 1024, 12 blocks, DPT taps {2, 5, 8, 11}; block internals
     # as VGGT-1B so that its weights map one to one.
     "paper": HOSTConfig(),
-    # Trains on 2 CPU cores: 112 px, conv patch embed, C = 192, 6 blocks.
+    # Trains on 2 CPU cores (benchmarks/host.py): 64 px, patch 8 (8 x 8 tokens per image), conv
+    # patch embed, C = 128, 4 blocks, one shared DPT decoder; ~4.8 M parameters (a 19 MB
+    # checkpoint), about 1 s per training step at V = 4, F = 5. The 112 px / C = 192 / 6-block
+    # version took 4.4 s per step, too slow for thousands of steps here.
     "tiny": HOSTConfig(
-        image_size=112, patch_size=14, width=192, heads=3, depth=6, dpt_taps=(1, 2, 4, 5),
-        dpt_features=64, dpt_out_channels=(32, 64, 128, 128), dpt_chunk_images=64,
+        image_size=64, patch_size=8, width=128, heads=2, depth=4, dpt_taps=(0, 1, 2, 3),
+        dpt_features=48, dpt_out_channels=(24, 48, 96, 96), dpt_shared=True, dpt_chunk_images=64,
         patch_embed="conv", freeze_patch_embed=False, pose_dim=128, pose_trunk_depth=1,
         pose_trunk_heads=4, layerscale_init=0.1,
     ),

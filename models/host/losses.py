@@ -11,8 +11,9 @@ weights (0.5, 0.5, 1, 1, 1); inside L_obj and L_hand l_trans = l_vert = 5, all o
 * Mask: 4-class cross-entropy (255 = unlabelled, ignored).
 * Rotations: geodesic arccos((tr(R_pred R_gt^T) - 1) / 2); translations, shapes and vertices:
   Euclidean norms ||.||_2 (per vector, per vertex), averaged.
-* Object: translation absolute in world; rotation relative to the chunk's first frame,
-  dR_gt = R_0^T R_f from ``object_to_world``.
+* Object: translation absolute in world; rotation relative to the chunk's first frame in the
+  world frame, dR_gt = R_f R_0^T from ``object_to_world`` (what cameras observe of an object
+  without a template; tasks/tracking_types.py's window convention).
 * Hands: only where ``hand_present`` is true; vertices through :class:`models.hand.HandModel`.
 """
 
@@ -187,7 +188,7 @@ class HOSTLoss(nn.Module):
         w = self.weights
         pose = t.object_to_world.to(out.object_trans.dtype)
         R = pose[..., :3, :3]
-        rel_gt = R[:, :1].transpose(-1, -2) @ R  # R_0^T R_f
+        rel_gt = R @ R[:, :1].transpose(-1, -2)  # R_f R_0^T
         terms["obj_rot"] = geodesic_distance(out.object_relative_rotation(), rel_gt).mean()
         terms["obj_trans"] = (out.object_trans - pose[..., :3, 3]).norm(dim=-1).mean()
         terms["obj"] = w.trans * terms["obj_trans"] + w.rot * terms["obj_rot"]

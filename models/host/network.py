@@ -24,7 +24,8 @@ class HOSTOutput:
     """Predictions for one batch of chunks; H, W are the network resolution (``image_size``).
 
     Hands are ordered [left, right] on their axis; object rotations are relative to the chunk's
-    first frame (dR_{0->f} = R_0^T R_f), object translations absolute in world (metres).
+    first frame in the world frame (dR_{0->f} = R_f R_0^T, tasks/tracking_types.py's window
+    convention), object translations absolute in world (metres).
     """
 
     depth: torch.Tensor  # [B, F, V, H, W] metres along camera z

@@ -10,13 +10,15 @@ import torch
 from .config import HOSTConfig, host_config
 
 
+MICRO_OVERRIDES: dict[str, Any] = dict(
+    image_size=32, patch_size=8, width=64, heads=2, depth=4, dpt_taps=(0, 1, 2, 3), dpt_features=16,
+    dpt_out_channels=(8, 16, 32, 32), pose_dim=64, pose_trunk_heads=4, pose_trunk_depth=1)
+"""Overrides of the tiny preset that make :func:`micro_config` (usable in TrainConfig.overrides)."""
+
+
 def micro_config(**overrides: Any) -> HOSTConfig:
     """The tiny preset shrunk to a fraction of a second per step on a CPU: 32 px, patch 8, C = 64, 4 blocks."""
-    values: dict[str, Any] = dict(
-        image_size=32, patch_size=8, width=64, heads=2, depth=4, dpt_taps=(0, 1, 2, 3), dpt_features=16,
-        dpt_out_channels=(8, 16, 32, 32), pose_dim=64, pose_trunk_heads=4, pose_trunk_depth=1)
-    values.update(overrides)
-    return host_config("tiny", **values)
+    return host_config("tiny", **{**MICRO_OVERRIDES, **overrides})
 
 
 def ring_cameras(views: int, size: int, radius: float = 0.6, fov_deg: float = 40.0,

@@ -154,25 +154,41 @@ class DPTHead(nn.Module):
 
 
 class DenseHeads(nn.Module):
-    """depth (+conf), world point map (+conf) and segmentation logits from the DPT taps."""
+    """depth (+conf), world point map (+conf) and segmentation logits from the DPT taps.
+
+    Separate decoders per output as in VGGT (so its depth and point heads load), or, with
+    ``dpt_shared``, one decoder whose last layer emits all ten channels: a third of the
+    convolution cost, which is what makes the tiny preset trainable on a CPU.
+    """
 
     def __init__(self, cfg: HOSTConfig) -> None:
         super().__init__()
         kw = dict(dim_in=2 * cfg.width, patch_size=cfg.patch_size, features=cfg.dpt_features,
                   out_channels=cfg.dpt_out_channels, chunk_images=cfg.dpt_chunk_images)
-        self.depth_head = DPTHead(out_dim=2, activation="exp", **kw)
-        self.point_head = DPTHead(out_dim=4, activation="inv_log", **kw)
-        self.seg_head = DPTHead(out_dim=cfg.seg_classes, activation="linear", confidence=False, **kw)
+        self.shared = cfg.dpt_shared
+        if self.shared:
+            self.dense_head = DPTHead(out_dim=6 + cfg.seg_classes, activation="linear", confidence=False, **kw)
+        else:
+            self.depth_head = DPTHead(out_dim=2, activation="exp", **kw)
+            self.point_head = DPTHead(out_dim=4, activation="inv_log", **kw)
+            self.seg_head = DPTHead(out_dim=cfg.seg_classes, activation="linear", confidence=False, **kw)
 
     def forward(self, taps: list[torch.Tensor], specials: int, grid: tuple[int, int]) -> dict[str, torch.Tensor]:
         """Returns depth, depth_conf [B, F, V, H, W]; points [B, F, V, H, W, 3]; points_conf;
         seg_logits [B, F, V, classes, H, W]."""
-        d = self.depth_head(taps, specials, grid)
-        p = self.point_head(taps, specials, grid)
+        if self.shared:
+            raw = self.dense_head(taps, specials, grid)
+            d = torch.cat([activate(raw[:, :, :, 0:1], "exp"), 1.0 + torch.exp(raw[:, :, :, 1:2])], dim=3)
+            p = torch.cat([activate(raw[:, :, :, 2:5], "inv_log"), 1.0 + torch.exp(raw[:, :, :, 5:6])], dim=3)
+            seg = raw[:, :, :, 6:]
+        else:
+            d = self.depth_head(taps, specials, grid)
+            p = self.point_head(taps, specials, grid)
+            seg = self.seg_head(taps, specials, grid)
         return {
             "depth": d[:, :, :, 0], "depth_conf": d[:, :, :, 1],
             "points": p[:, :, :, :3].movedim(3, -1), "points_conf": p[:, :, :, 3],
-            "seg_logits": self.seg_head(taps, specials, grid),
+            "seg_logits": seg,
         }
 
 

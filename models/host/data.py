@@ -1,0 +1,238 @@
+"""Training chunks for HOST from synthetic captures: images, cameras and exact targets.
+
+Each capture is read once and held at the network resolution (a 21 x 30 capture at 64 px is
+~8 MB of images plus its depth and masks), so a training step costs no disk reads. A sample is a
+random window of F consecutive frames seen by a random subset of 4..V views, with per-view colour
+jitter; targets follow :class:`models.host.losses.HOSTTargets`.
+
+Resizing matches :meth:`HOST.prepare_inputs` (bilinear with antialiasing), so the images a model
+trains on equal those it sees at inference on full-resolution frames. Depth is block-averaged
+where the block is one smooth surface and sampled nearest across edges (an average across an
+occluding edge would be a depth that exists nowhere); masks are sampled nearest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from storage.capture_store import Capture
+
+from .geometry import scale_intrinsics
+from .losses import HOSTTargets
+
+
+class TrainingDataError(ValueError):
+    """A capture that cannot serve as training data; the message names it."""
+
+
+def resize_images(images: torch.Tensor, size: int) -> torch.Tensor:
+    """[N, 3, H, W] float in [0, 1] -> [N, 3, size, size] (bilinear, antialiased: as HOST resizes)."""
+    if images.shape[-2:] == (size, size):
+        return images
+    return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+
+
+def resize_depth(depth: torch.Tensor, size: int, tolerance_m: float = 0.01) -> torch.Tensor:
+    """[N, H, W] metres (0 = none) -> [N, size, size].
+
+    For an integer factor k, a network pixel's centre is the centre of a k x k block, which no
+    source pixel hits; the block mean is exact there on smooth surfaces. Blocks that straddle an
+    edge (a missing pixel, or a depth spread over ``tolerance_m``) take their nearest depth
+    instead of a mix that lies on no surface. Other factors fall back to nearest sampling.
+    """
+    H, W = depth.shape[-2:]
+    if (H, W) == (size, size):
+        return depth
+    if H % size or W % size or H // size != W // size:
+        return resize_nearest(depth, size)
+    k = H // size
+    blocks = depth.reshape(-1, size, k, size, k).permute(0, 1, 3, 2, 4).flatten(-2)  # [N, S, S, k*k]
+    smooth = (blocks.min(-1).values > 0) & (blocks.max(-1).values - blocks.min(-1).values <= tolerance_m)
+    return torch.where(smooth, blocks.mean(-1), resize_nearest(depth, size)).reshape(depth.shape[:-2] + (size, size))
+
+
+def resize_nearest(maps: torch.Tensor, size: int) -> torch.Tensor:
+    """[N, H, W] -> [N, size, size], nearest (keeps depth 0 = none and class ids exact)."""
+    if maps.shape[-2:] == (size, size):
+        return maps
+    return F.interpolate(maps[:, None].float(), size=(size, size), mode="nearest")[:, 0].to(maps.dtype)
+
+
+@dataclass
+class CaptureTensors:
+    """One capture at network resolution. images [V, N, 3, S, S] u8; depth [V, N, S, S] f32;
+    masks [V, N, S, S] u8; K [V, 3, 3] at S; world_to_cam [V, 4, 4]; object_to_world [N, 4, 4];
+    hand_betas [2, 10]; hand_pose [N, 2, 16, 3]; hand_trans [N, 2, 3]; hand_present [N, 2]."""
+
+    capture_id: str
+    images: torch.Tensor
+    depth: torch.Tensor
+    masks: torch.Tensor
+    K: torch.Tensor
+    world_to_cam: torch.Tensor
+    object_to_world: torch.Tensor
+    hand_betas: torch.Tensor
+    hand_pose: torch.Tensor
+    hand_trans: torch.Tensor
+    hand_present: torch.Tensor
+
+    @property
+    def n_views(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.images.shape[1])
+
+    @classmethod
+    def load(cls, capture: Capture, size: int) -> "CaptureTensors":
+        """Read a synthetic capture (frames + gt/) and resize it to ``size`` x ``size``."""
+        cid = capture.capture_id
+        if not capture.has_ground_truth:
+            raise TrainingDataError(f"capture {cid!r} has no gt/ group: only synthetic (or pseudo-labelled) "
+                                    "captures can train HOST")
+        gt = capture.group["gt"]
+        missing = [k for k in ("depth", "masks", "object_to_world", "hands") if k not in gt]
+        if missing:
+            raise TrainingDataError(f"capture {cid!r}: gt/ lacks {', '.join(missing)}")
+        V, N, H, W = capture.n_views, capture.n_frames, capture.height, capture.width
+        images, depth, masks = [], [], []
+        for v in range(V):
+            frames = torch.from_numpy(capture.chunk(0, N, [v])[:, 0]).permute(0, 3, 1, 2)  # [N, 3, H, W]
+            small = resize_images(frames.float() / 255.0, size)
+            images.append((small * 255.0).round().clamp(0, 255).to(torch.uint8))
+            block = lambda name: torch.from_numpy(capture.ground_truth_block(name, 0, N, [v])[:, 0])  # noqa: E731
+            depth.append(resize_depth(block("depth").float(), size))
+            masks.append(resize_nearest(block("masks"), size))
+        cams = capture.cameras
+        hands = gt["hands"]
+        return cls(
+            capture_id=cid, images=torch.stack(images), depth=torch.stack(depth), masks=torch.stack(masks),
+            K=scale_intrinsics(torch.from_numpy(cams.K).float(), size / W, size / H),
+            world_to_cam=torch.from_numpy(cams.world_to_cam).float(),
+            object_to_world=torch.from_numpy(np.asarray(gt["object_to_world"][:], np.float32)),
+            hand_betas=torch.from_numpy(np.asarray(hands["betas"][:], np.float32)),
+            hand_pose=torch.from_numpy(np.asarray(hands["pose"][:], np.float32)),
+            hand_trans=torch.from_numpy(np.asarray(hands["trans"][:], np.float32)),
+            hand_present=torch.from_numpy(np.asarray(hands["present"][:], bool)),
+        )
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    frames: int = 5
+    """Frames per chunk (the inference window)."""
+    min_views: int = 4
+    max_views: int = 6
+    """Views per chunk are drawn uniformly from [min_views, max_views] (capped at the rig's V)."""
+    color_jitter: float = 0.15
+    """Per-view brightness and contrast factors in 1 +- this, per-channel gains in 1 +- a third of it."""
+
+
+@dataclass
+class Batch:
+    """Model inputs and targets of one batch (all chunks share V and F)."""
+
+    images: torch.Tensor  # [B, F, V, 3, S, S] float in [0, 1]
+    K: torch.Tensor  # [B, V, 3, 3]
+    world_to_cam: torch.Tensor  # [B, V, 4, 4]
+    frame_ids: torch.Tensor  # [B, F]
+    targets: HOSTTargets
+
+    def inputs(self) -> dict[str, torch.Tensor]:
+        return {"images": self.images, "K": self.K, "world_to_cam": self.world_to_cam, "frame_ids": self.frame_ids}
+
+    def to(self, device: torch.device | str) -> "Batch":
+        t = self.targets
+        moved = HOSTTargets(**{k: (getattr(t, k).to(device) if getattr(t, k) is not None else None)
+                               for k in t.__dataclass_fields__})
+        return Batch(self.images.to(device), self.K.to(device), self.world_to_cam.to(device),
+                     self.frame_ids.to(device), moved)
+
+
+def color_jitter(images: torch.Tensor, strength: float, generator: torch.Generator) -> torch.Tensor:
+    """Per-view photometric jitter. images [F, V, 3, S, S] in [0, 1] -> same (one draw per view,
+    shared by its frames, as a camera's exposure and white balance are)."""
+    if strength <= 0:
+        return images
+    V = images.shape[1]
+    u = lambda *shape: torch.rand(*shape, generator=generator) * 2 - 1  # noqa: E731
+    brightness = 1 + strength * u(V)
+    contrast = 1 + strength * u(V)
+    gains = 1 + strength / 3 * u(V, 3)
+    mean = images.mean(dim=(0, 2, 3, 4), keepdim=True)
+    out = (images - mean) * contrast.view(1, V, 1, 1, 1) + mean
+    out = out * brightness.view(1, V, 1, 1, 1) * gains.view(1, V, 3, 1, 1)
+    return out.clamp(0.0, 1.0)
+
+
+class ChunkSampler:
+    """Random training chunks over a set of loaded captures (deterministic given the seed)."""
+
+    def __init__(self, captures: list[CaptureTensors], config: SamplerConfig = SamplerConfig(), seed: int = 0):
+        if not captures:
+            raise TrainingDataError("no training captures")
+        short = [c.capture_id for c in captures if c.n_frames < config.frames]
+        if short:
+            raise TrainingDataError(f"captures shorter than {config.frames} frames: {short}")
+        few = [c.capture_id for c in captures if c.n_views < config.min_views]
+        if few:
+            raise TrainingDataError(f"captures with fewer than {config.min_views} views: {few}")
+        self.captures = captures
+        self.config = config
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _randint(self, low: int, high: int) -> int:
+        """Uniform integer in [low, high]."""
+        return int(torch.randint(low, high + 1, (1,), generator=self.generator))
+
+    def chunk(self, capture: CaptureTensors, start: int, views: list[int], jitter: bool = True) -> Batch:
+        """One chunk (batch of 1): frames start..start+F-1 of ``views``."""
+        Fn = self.config.frames
+        sl = slice(start, start + Fn)
+        idx = torch.tensor(views)
+        images = capture.images[idx, sl].float().div(255.0).transpose(0, 1)  # [F, V, 3, S, S]
+        if jitter:
+            images = color_jitter(images, self.config.color_jitter, self.generator)
+        targets = HOSTTargets(
+            depth=capture.depth[idx, sl].transpose(0, 1)[None],
+            masks=capture.masks[idx, sl].transpose(0, 1).long()[None],
+            world_to_cam=capture.world_to_cam[idx][None],
+            object_to_world=capture.object_to_world[sl][None],
+            hand_betas=capture.hand_betas[None], hand_pose=capture.hand_pose[sl][None],
+            hand_trans=capture.hand_trans[sl][None], hand_present=capture.hand_present[sl][None])
+        return Batch(images[None], capture.K[idx][None], capture.world_to_cam[idx][None],
+                     torch.arange(Fn)[None], targets)
+
+    def sample(self, batch_size: int = 1) -> Batch:
+        """``batch_size`` random chunks with one shared view count."""
+        cfg = self.config
+        max_views = min(cfg.max_views, min(c.n_views for c in self.captures))
+        n_views = self._randint(cfg.min_views, max_views)
+        chunks = []
+        for _ in range(batch_size):
+            cap = self.captures[self._randint(0, len(self.captures) - 1)]
+            start = self._randint(0, cap.n_frames - cfg.frames)
+            views = torch.randperm(cap.n_views, generator=self.generator)[:n_views].tolist()
+            chunks.append(self.chunk(cap, start, views))
+        return collate(chunks)
+
+
+def collate(chunks: list[Batch]) -> Batch:
+    """Concatenate batches of equal V and F along the batch axis."""
+    if len(chunks) == 1:
+        return chunks[0]
+    cat = lambda xs: torch.cat(xs, dim=0)  # noqa: E731
+    fields = chunks[0].targets.__dataclass_fields__
+    targets = HOSTTargets(**{k: (cat([getattr(c.targets, k) for c in chunks])
+                                 if getattr(chunks[0].targets, k) is not None else None) for k in fields})
+    return Batch(cat([c.images for c in chunks]), cat([c.K for c in chunks]), cat([c.world_to_cam for c in chunks]),
+                 cat([c.frame_ids for c in chunks]), targets)
+
+
+__all__ = ["CaptureTensors", "SamplerConfig", "ChunkSampler", "Batch", "collate", "color_jitter",
+           "resize_images", "resize_depth", "resize_nearest", "TrainingDataError"]

@@ -1,0 +1,200 @@
+"""Held-out accuracy of a HOST model on synthetic captures, next to trivial baselines.
+
+Each capture runs through the same sliding-window inference as production (into an in-memory
+group), and its outputs are compared with the capture's ``gt/`` at the network resolution:
+
+* mask IoU: object class, and the mean of the left- and right-hand class IoUs (pixels pooled over
+  all frames and views);
+* depth AbsRel: mean |d - d_gt| / d_gt over foreground pixels (hands and object);
+* object rotation error within a window: geodesic angle between the predicted and true
+  R_{w->w+k} (k >= 1), degrees; object translation error: ||t - t_gt||, mm, per window frame;
+* hand MPJPE: the 21 keypoints of the window-averaged hand parameters vs ground truth, mm,
+  in world (absolute) and after subtracting the wrist (root-relative), present hands only.
+
+Baselines (no image evidence): identity rotation; the mean object translation of the training
+captures; the mean training hand (shape, pose, translation per side); a constant depth (the
+median foreground depth of the training captures).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import zarr
+
+from models.hand import hand_model
+from models.host.checkpoint import load_checkpoint
+from models.host.data import CaptureTensors
+from storage.capture_store import Capture, CaptureStore
+from tasks.host_inference import InferenceConfig, run_inference
+from tasks.tracking_types import read_host_predictions
+
+SIDES = ("left", "right")
+
+
+@dataclass
+class TrainingPrior:
+    """What the baselines may know: statistics of the training captures' ground truth."""
+
+    object_translation: np.ndarray  # [3]
+    hand_betas: np.ndarray  # [2, 10]
+    hand_pose: np.ndarray  # [2, 16, 3]
+    hand_trans: np.ndarray  # [2, 3]
+    depth: float
+
+    @classmethod
+    def from_captures(cls, captures: Sequence[Capture], depth_captures: int = 4) -> "TrainingPrior":
+        trans, betas, pose, htrans, depths = [], [], [], [], []
+        for i, cap in enumerate(captures):
+            gt = cap.group["gt"]
+            trans.append(np.asarray(gt["object_to_world"][:, :3, 3]))
+            hands = gt["hands"]
+            present = np.asarray(hands["present"][:])
+            betas.append(np.asarray(hands["betas"][:]))
+            p, t = np.asarray(hands["pose"][:]), np.asarray(hands["trans"][:])
+            for h in range(2):
+                pose.append((h, p[present[:, h], h]))
+                htrans.append((h, t[present[:, h], h]))
+            if i < depth_captures:
+                d = cap.ground_truth_block("depth", 0, cap.n_frames)
+                m = cap.ground_truth_block("masks", 0, cap.n_frames)
+                depths.append(d[(m > 0) & (d > 0)])
+        side_mean = lambda rows: np.stack([np.concatenate([r for h, r in rows if h == s]).mean(0)  # noqa: E731
+                                           for s in range(2)])
+        return cls(np.concatenate(trans).mean(0), np.mean(betas, axis=0), side_mean(pose), side_mean(htrans),
+                   float(np.median(np.concatenate(depths))))
+
+
+@dataclass
+class CaptureMetrics:
+    capture_id: str
+    views: int
+    values: dict[str, float] = field(default_factory=dict)
+    baselines: dict[str, float] = field(default_factory=dict)
+
+
+def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    union = np.logical_or(pred, gt).sum()
+    return float(np.logical_and(pred, gt).sum() / union) if union else float("nan")
+
+
+def _geodesic_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    cos = (np.einsum("...ij,...ij->...", A, B) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _keypoints(side: str, betas: np.ndarray, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    hand = hand_model(side)
+    with torch.no_grad():
+        out = hand(torch.as_tensor(betas, dtype=torch.float32), torch.as_tensor(pose, dtype=torch.float32),
+                   torch.as_tensor(trans, dtype=torch.float32))
+    return out.keypoints.double().numpy()
+
+
+def evaluate_capture(model, capture: Capture, prior: TrainingPrior, views: Sequence[int] | None = None,
+                     config: InferenceConfig = InferenceConfig(), device: str = "cpu") -> CaptureMetrics:
+    """Run HOST on one capture (optionally a view subset) and score it against gt/."""
+    config = InferenceConfig(window=config.window, stride=config.stride, batch_windows=config.batch_windows,
+                             views=tuple(views) if views is not None else None)
+    group = zarr.open_group(zarr.storage.MemoryStore(), mode="w", zarr_format=3)
+    run_inference(capture, model, group, config, device=device)
+    S = model.config.image_size
+    view_ids = list(group.attrs["view_ids"])
+    gt = CaptureTensors.load(capture, S)
+    gt_masks = gt.masks[view_ids].transpose(0, 1).numpy()  # [N, V, S, S]
+    gt_depth = gt.depth[view_ids].transpose(0, 1).numpy()
+    labels = np.asarray(group["seg_prob"][:], np.float32).argmax(axis=2)  # [N, V, S, S]
+    depth = np.asarray(group["depth"][:])
+    m = CaptureMetrics(capture.capture_id, len(view_ids))
+    m.values["object_iou"] = _iou(labels == 3, gt_masks == 3)
+    m.values["hand_iou"] = float(np.nanmean([_iou(labels == c, gt_masks == c) for c in (1, 2)]))
+    fg = (gt_masks > 0) & (gt_depth > 0)
+    m.values["depth_absrel"] = float(np.mean(np.abs(depth[fg] - gt_depth[fg]) / gt_depth[fg]))
+    m.baselines["depth_absrel"] = float(np.mean(np.abs(prior.depth - gt_depth[fg]) / gt_depth[fg]))
+    windows, _ = read_host_predictions(group, capture.capture_id)
+    poses = gt.object_to_world.double().numpy()
+    rot_err, trans_err, base_trans = [], [], []
+    for w, s in enumerate(windows.window_starts):
+        for k in range(windows.window_size):
+            f = int(s) + k
+            true_rel = poses[f, :3, :3] @ poses[int(s), :3, :3].T
+            if k > 0:
+                rot_err.append(_geodesic_deg(windows.rotations[w, k], true_rel))
+            trans_err.append(np.linalg.norm(windows.translations[w, k] - poses[f, :3, 3]))
+            base_trans.append(np.linalg.norm(prior.object_translation - poses[f, :3, 3]))
+    base_rot = [_geodesic_deg(np.eye(3), poses[int(s) + k, :3, :3] @ poses[int(s), :3, :3].T)
+                for s in windows.window_starts for k in range(1, windows.window_size)]
+    m.values["rotation_err_deg"] = float(np.mean(rot_err))
+    m.baselines["rotation_err_deg"] = float(np.mean(base_rot))
+    m.values["translation_err_mm"] = 1000 * float(np.mean(trans_err))
+    m.baselines["translation_err_mm"] = 1000 * float(np.mean(base_trans))
+    present = gt.hand_present.numpy()
+    errs = {"mpjpe_mm": [], "mpjpe_rr_mm": []}
+    base = {"mpjpe_mm": [], "mpjpe_rr_mm": []}
+    for h, side in enumerate(SIDES):
+        sel = present[:, h]
+        if not sel.any():
+            continue
+        n = int(sel.sum())
+        true = _keypoints(side, gt.hand_betas[h].expand(n, 10).numpy(), gt.hand_pose[sel, h].numpy(),
+                          gt.hand_trans[sel, h].numpy())
+        pred = _keypoints(side, group["hand_betas"][:][sel, h], group["hand_pose"][:][sel, h],
+                          group["hand_trans"][:][sel, h])
+        mean = _keypoints(side, np.repeat(prior.hand_betas[h][None], n, 0), np.repeat(prior.hand_pose[h][None], n, 0),
+                          np.repeat(prior.hand_trans[h][None], n, 0))
+        for out, p in ((errs, pred), (base, mean)):
+            out["mpjpe_mm"].append(np.linalg.norm(p - true, axis=-1).reshape(-1))
+            rr = (p - p[:, :1]) - (true - true[:, :1])
+            out["mpjpe_rr_mm"].append(np.linalg.norm(rr, axis=-1).reshape(-1))
+    for key in errs:
+        if errs[key]:
+            m.values[key] = 1000 * float(np.mean(np.concatenate(errs[key])))
+            m.baselines[key] = 1000 * float(np.mean(np.concatenate(base[key])))
+    return m
+
+
+AIMS = {"object_iou": (">=", 0.85), "hand_iou": (">=", 0.85), "depth_absrel": ("<=", 0.03),
+        "rotation_err_deg": ("<=", 5.0), "translation_err_mm": ("<=", 10.0), "mpjpe_mm": ("<=", 15.0)}
+LABELS = {"object_iou": "object mask IoU", "hand_iou": "hand mask IoU", "depth_absrel": "depth AbsRel (fg)",
+          "rotation_err_deg": "object rotation err, deg (in window)", "translation_err_mm": "object translation err, mm",
+          "mpjpe_mm": "hand MPJPE, mm (world)", "mpjpe_rr_mm": "hand MPJPE, mm (root-relative)"}
+
+
+def summarise(results: Sequence[CaptureMetrics]) -> dict[str, dict[str, float]]:
+    """Mean over captures of each metric and its baseline."""
+    keys = [k for k in LABELS if any(k in r.values for r in results)]
+    out = {}
+    for k in keys:
+        vals = [r.values[k] for r in results if k in r.values]
+        bases = [r.baselines[k] for r in results if k in r.baselines]
+        out[k] = {"model": float(np.nanmean(vals)), "baseline": float(np.mean(bases)) if bases else float("nan")}
+    return out
+
+
+def markdown_table(summary: dict[str, dict[str, float]]) -> str:
+    lines = ["| metric | HOST tiny | trivial baseline | aim | met |", "|---|---|---|---|---|"]
+    for k, row in summary.items():
+        aim = AIMS.get(k)
+        met = "-"
+        if aim:
+            op, bound = aim
+            met = "yes" if (row["model"] >= bound if op == ">=" else row["model"] <= bound) else "no"
+        base = "-" if np.isnan(row["baseline"]) else f"{row['baseline']:.3f}"
+        lines.append(f"| {LABELS[k]} | {row['model']:.3f} | {base} | {f'{aim[0]} {aim[1]}' if aim else '-'} | {met} |")
+    return "\n".join(lines)
+
+
+def evaluate_model(model_path: Path, store: CaptureStore, eval_ids: Sequence[str], train_ids: Sequence[str],
+                   views: Sequence[int] | None = None, device: str = "cpu") -> tuple[list[CaptureMetrics], dict]:
+    model = load_checkpoint(model_path, device=device)
+    prior = TrainingPrior.from_captures([store.open(c) for c in train_ids])
+    results = [evaluate_capture(model, store.open(c), prior, views=views, device=device) for c in eval_ids]
+    return results, summarise(results)
+
+
+__all__ = ["TrainingPrior", "CaptureMetrics", "evaluate_capture", "evaluate_model", "summarise", "markdown_table",
+           "AIMS"]
