@@ -30,16 +30,21 @@ from models.hopg.scene import camera_centres, render_rigid_frame
 from results import append_results, markdown_table
 from tasks.hopg_problem import HELD_OUT, Problem, build_problem
 
-def time_full_step(problem: Problem, train: list[int], reps: int) -> float:
-    """Seconds of one step: 5 frames x all training views, forward + backward + Adam."""
+def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: bool = False) -> tuple[float, float]:
+    """(one-off backdrop build s, seconds of one step): 5 frames x all training views, forward +
+    backward + Adam. learn_scales=True renders the background with the object every time (before)."""
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
     obj = ObjectField(t(problem.points), t(problem.normals), t(problem.colours).clamp(0.02, 0.98),
                       torch.as_tensor(problem.init_poses))
     w2c, K = t(problem.world_to_cam), t(problem.K)
-    bg = BackgroundField(camera_centres(w2c).mean(0), 10.0, 2000)
+    bg = BackgroundField(camera_centres(w2c).mean(0), 10.0, 2000, learn_scales=learn_scales)
     opt = build_optimizer({"object": obj, "background": bg})
     target = t(problem.images) / 255.0
     H, W = target.shape[2:4]
+    t0 = time.perf_counter()
+    if bg.static:
+        bg.backdrop(w2c[train], K[train], W, H)
+    build = time.perf_counter() - t0
     w = LossWeights()
     best = float("inf")
     for _ in range(reps):
@@ -53,7 +58,7 @@ def time_full_step(problem: Problem, train: list[int], reps: int) -> float:
         (w.smooth * pose_smoothness(obj.poses(torch.arange(5)))).backward()
         opt.step()
         best = min(best, time.perf_counter() - t0)
-    return best
+    return build, best
 
 
 def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int, views_per_frame: int) -> dict:
@@ -91,9 +96,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         step_size = 32 if args.quick else 128
         step_problem = build_problem(Path(tmp) / "step", step_size, 5, args.points)
-        step_s = time_full_step(step_problem, train, args.step_reps)
-        rows.append([f"one HOPG step, 5 frames x 17 views, {step_size}px, {args.points} obj + 2000 bg splats",
-                     f"{step_s:.1f} s", "", "", "", ""])
+        build_s, step_s = time_full_step(step_problem, train, args.step_reps)
+        _, joint_s = time_full_step(step_problem, train, 1, learn_scales=True)
+        label = f"one HOPG step, 5 frames x 17 views, {step_size}px, {args.points} obj + 2000 bg splats"
+        rows.append([f"{label}, background jointly rendered (before)", f"{joint_s:.1f} s", "", "", "", ""])
+        rows.append([f"{label}, static backdrop (built once: {build_s:.1f} s)",
+                     f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", ""])
         problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points)
         r0, t0 = pose_errors(problem.init_poses, problem.gt_poses)
         rows.append(["initial poses", "", f"{np.median(r0):.2f}", f"{np.median(t0):.2f}", "", ""])

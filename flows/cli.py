@@ -283,6 +283,46 @@ def infer(
                f"-> {summary['run_path']}/host")
 
 
+@app.command("host-eval")
+def host_eval(
+    model: Annotated[Optional[Path], typer.Option(help="HOST checkpoint (default: the shipped tiny model).")] = None,
+    seeds: Annotated[str, typer.Option(help="Held-out capture seeds (synthesised if missing).")] = "9003-9005",
+    prefix: Annotated[str, typer.Option(help="Held-out capture ids are <prefix>-s<seed>.")] = "synth-val",
+    train_seeds: Annotated[str, typer.Option(help="Training seeds, for the baselines' priors.")] = "1000-1039",
+    train_prefix: Annotated[str, typer.Option(help="Training capture ids are <train-prefix>-s<seed>.")] = "synth-train",
+    views: Annotated[int, typer.Option(help="Evenly spaced cameras to use (0 = all).")] = 0,
+    out: Annotated[Optional[Path], typer.Option(help="Also write the results as JSON here.")] = None,
+    device: Annotated[Optional[str], typer.Option(help="cpu | cuda (default: settings).")] = None,
+) -> None:
+    """Held-out HOST metrics (mask IoU, depth AbsRel, object pose, hand MPJPE) next to trivial baselines."""
+    from storage.capture_store import CaptureStore
+    from tasks.host_evaluation import evaluate_model, markdown_table
+    from tasks.host_inference import InferenceError, resolve_model
+    from tasks.host_training import parse_seeds, synthetic_captures
+
+    settings = _settings()
+    store = CaptureStore(settings.captures_dir)
+    try:
+        path = resolve_model(model)
+        eval_ids = synthetic_captures(store, parse_seeds(seeds), prefix)
+        train_ids = [f"{train_prefix}-s{s}" for s in parse_seeds(train_seeds)]
+    except (InferenceError, ValueError) as exc:
+        _fail(str(exc))
+    missing = [c for c in train_ids if not store.exists(c)]
+    if missing:
+        _fail(f"training captures for the baselines are missing: {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    n_views = store.open(eval_ids[0]).n_views
+    view_ids = None if views in (0, n_views) else [round(i * n_views / views) % n_views for i in range(views)]
+    results, summary = evaluate_model(path, store, eval_ids, train_ids, views=view_ids,
+                                      device=device or settings.torch_device)
+    typer.echo(f"{path.name} on {', '.join(eval_ids)} ({views or n_views} views)\n")
+    typer.echo(markdown_table(summary))
+    if out is not None:
+        out.write_text(json.dumps({"model": str(path), "captures": eval_ids, "views": views or n_views,
+                                   "summary": summary,
+                                   "per_capture": [{"capture": r.capture_id, **r.values} for r in results]}, indent=2))
+
+
 @app.command()
 def synth(
     capture_id: Annotated[Optional[str], typer.Option("--id", help="Capture id (default: synth-<object>-s<seed>).")] = None,

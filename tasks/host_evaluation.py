@@ -83,8 +83,9 @@ def _iou(pred: np.ndarray, gt: np.ndarray) -> float:
 
 
 def _geodesic_deg(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    cos = (np.einsum("...ij,...ij->...", A, B) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    """Angle of A B^T in degrees, from the chordal distance (well conditioned near 0, unlike arccos)."""
+    chord = np.linalg.norm(np.asarray(A) - np.asarray(B), axis=(-2, -1))
+    return np.degrees(2.0 * np.arcsin(np.clip(chord / (2.0 * np.sqrt(2.0)), 0.0, 1.0)))
 
 
 def _keypoints(side: str, betas: np.ndarray, pose: np.ndarray, trans: np.ndarray) -> np.ndarray:
@@ -102,8 +103,13 @@ def evaluate_capture(model, capture: Capture, prior: TrainingPrior, views: Seque
                              views=tuple(views) if views is not None else None)
     group = zarr.open_group(zarr.storage.MemoryStore(), mode="w", zarr_format=3)
     run_inference(capture, model, group, config, device=device)
-    S = model.config.image_size
-    view_ids = list(group.attrs["view_ids"])
+    return score_host_outputs(group, capture, prior)
+
+
+def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior) -> CaptureMetrics:
+    """Score a ``host/`` group (tasks/host_inference.py's layout) against the capture's gt/."""
+    S = int(group["depth"].shape[-1])
+    view_ids = list(group.attrs.get("view_ids", range(capture.n_views)))
     gt = CaptureTensors.load(capture, S)
     gt_masks = gt.masks[view_ids].transpose(0, 1).numpy()  # [N, V, S, S]
     gt_depth = gt.depth[view_ids].transpose(0, 1).numpy()
@@ -116,7 +122,7 @@ def evaluate_capture(model, capture: Capture, prior: TrainingPrior, views: Seque
     m.values["depth_absrel"] = float(np.mean(np.abs(depth[fg] - gt_depth[fg]) / gt_depth[fg]))
     m.baselines["depth_absrel"] = float(np.mean(np.abs(prior.depth - gt_depth[fg]) / gt_depth[fg]))
     windows, _ = read_host_predictions(group, capture.capture_id)
-    poses = gt.object_to_world.double().numpy()
+    poses = np.asarray(capture.group["gt"]["object_to_world"][:], np.float64)
     rot_err, trans_err, base_trans = [], [], []
     for w, s in enumerate(windows.window_starts):
         for k in range(windows.window_size):
@@ -197,4 +203,4 @@ def evaluate_model(model_path: Path, store: CaptureStore, eval_ids: Sequence[str
 
 
 __all__ = ["TrainingPrior", "CaptureMetrics", "evaluate_capture", "evaluate_model", "summarise", "markdown_table",
-           "AIMS"]
+           "AIMS", "score_host_outputs"]

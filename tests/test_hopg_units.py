@@ -149,7 +149,9 @@ def test_optimizer_has_one_group_per_parameter_kind_with_its_rate() -> None:
     assert rates["pose_rotation"] == default_learning_rates()["pose_rotation"]
     assert {"specular_mlp", "environment", "transfer", "colour_logit", "pose_translation"} <= set(rates)
     n_params = sum(len(g["params"]) for g in opt.param_groups)
-    assert n_params == len(list(obj.parameters())) + 2
+    assert n_params == len(list(obj.parameters())) + 1  # a static background learns its colours only
+    learnt = build_optimizer({"bg": BackgroundField(torch.zeros(3), count=10, learn_scales=True)})
+    assert {g["name"] for g in learnt.param_groups} == {"log_scales", "colour_logit"}
     frozen = build_optimizer({"object": obj}, frozen=("pose_rotation", "pose_translation"))
     assert "pose_rotation" not in {g["name"] for g in frozen.param_groups}
 

@@ -180,3 +180,22 @@ def test_depth_unprojection_reprojects_to_its_pixels() -> None:
     uv = torch.einsum("vij,vhwj->vhwi", K, cam)
     v, u = torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="ij")
     torch.testing.assert_close(uv[..., 0] / uv[..., 2], u.expand(2, 16, 16), rtol=1e-4, atol=1e-4)
+
+
+def test_class_centroids_by_hand() -> None:
+    """Confident pixels of a class average to its points; an unseen class falls back to the scene mean."""
+    from models.host.geometry import class_centroids
+
+    points = torch.zeros(1, 1, 2, 1, 2, 3, dtype=torch.float64)  # 2 views x 1 x 2 pixels
+    points[0, 0, 0, 0, 0] = torch.tensor([1.0, 0, 0])  # view 0: object
+    points[0, 0, 0, 0, 1] = torch.tensor([0.0, 2, 0])  # view 0: left hand
+    points[0, 0, 1, 0, 0] = torch.tensor([3.0, 0, 0])  # view 1: object
+    points[0, 0, 1, 0, 1] = torch.tensor([0.0, 0, 4])  # view 1: background
+    logits = torch.full((1, 1, 2, 4, 1, 2), -60.0, dtype=torch.float64)
+    logits[0, 0, 0, 3, 0, 0] = logits[0, 0, 1, 3, 0, 0] = 60.0
+    logits[0, 0, 0, 1, 0, 1] = logits[0, 0, 1, 0, 0, 1] = 60.0
+    got = class_centroids(points, logits, prior_pixels=1e-9)[0, 0]
+    torch.testing.assert_close(got[3], torch.tensor([2.0, 0, 0], dtype=torch.float64))
+    torch.testing.assert_close(got[1], torch.tensor([0.0, 2, 0], dtype=torch.float64))
+    scene = points[0, 0].reshape(-1, 3).mean(0)
+    torch.testing.assert_close(class_centroids(points, logits, prior_pixels=1.0)[0, 0, 2], scene)

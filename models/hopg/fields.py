@@ -150,27 +150,46 @@ class ObjectField(nn.Module):
 class BackgroundField(nn.Module):
     """Static background: Gaussians on a large sphere facing its centre, learned colours.
 
+    With fixed geometry (``learn_scales=False``, the default) the background is a backdrop: every
+    one of its splats lies behind everything inside the sphere, so for a camera its image is a
+    fixed sparse weighted sum of the splat colours, composited under the foreground's
+    transmittance. :meth:`backdrop` builds those weights once per camera (with the tile backend's
+    own alphas and order) and reuses them, which removes the background from every later render:
+    it was ~94 % of a HOPG step (benchmarks/hopg.py).
+
     Args:
         centre: Sphere centre, world frame. [3]
         radius: Sphere radius, metres (large against the capture volume).
         count: Number of splats (Fibonacci spiral).
         colour: Initial linear colour.
+        overlap: Splat standard deviation as a fraction of the splat spacing.
+        learn_scales: Optimise the splat sizes too (then every render includes the splats).
     """
 
     def __init__(self, centre: Tensor, radius: float = 10.0, count: int = 2000, colour: float = 0.3,
-                 overlap: float = 0.8) -> None:
+                 overlap: float = 0.8, learn_scales: bool = False) -> None:
         super().__init__()
         dt, dev = centre.dtype, centre.device
         dirs = fibonacci_sphere(count, dtype=dt, device=dev)
         self.register_buffer("means", centre + radius * dirs)
         self.register_buffer("quats", matrix_to_quat(frame_from_normals(-dirs)))
         sigma = overlap * radius * math.sqrt(4 * math.pi / count)
-        self.log_scales = nn.Parameter(torch.full((count, 2), math.log(sigma), dtype=dt, device=dev))
+        log_scales = torch.full((count, 2), math.log(sigma), dtype=dt, device=dev)
+        if learn_scales:
+            self.log_scales = nn.Parameter(log_scales)
+        else:
+            self.register_buffer("log_scales", log_scales)
         self.colour_logit = nn.Parameter(torch.full((count, 3), float(logit(torch.tensor(colour))), dtype=dt, device=dev))
+        self._weights: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
 
     @property
     def num_gaussians(self) -> int:
         return self.means.shape[0]
+
+    @property
+    def static(self) -> bool:
+        """True when the geometry is fixed, so :meth:`backdrop` applies."""
+        return not isinstance(self.log_scales, nn.Parameter)
 
     def colours(self) -> Tensor:
         """Linear colours. [N, 3]"""
@@ -183,3 +202,29 @@ class BackgroundField(nn.Module):
                       torch.full((n,), 0.99, dtype=self.means.dtype, device=self.means.device),
                       self.colours()[None].expand(n_views, n, 3),
                       torch.full((n,), BACKGROUND_LABEL, dtype=torch.int64, device=self.means.device))
+
+    def _view_backdrop(self, world_to_cam: Tensor, K: Tensor, width: int, height: int, num_labels: int):
+        from .render.tile import static_backdrop
+        from .render.types import prepare_inputs
+
+        key = (width, height, num_labels, tuple(world_to_cam.detach().cpu().double().flatten().tolist()),
+               tuple(K.detach().cpu().double().flatten().tolist()))
+        if key not in self._weights:
+            s = self.splats(1)
+            inp = prepare_inputs(s.means, s.quats, s.scales, s.opacities, s.colors[0].detach(), s.labels,
+                                 world_to_cam[None].detach(), K[None].detach(), width, height, num_labels=num_labels)
+            self._weights[key] = static_backdrop(inp)
+        return self._weights[key]
+
+    def backdrop(self, world_to_cam: Tensor, K: Tensor, width: int, height: int, num_labels: int = 4) -> Tensor:
+        """Raw sums of the background alone in V views, for ``render(..., backdrop=...)``:
+        [V, H, W, 3 + 3 + L + 1 + 5], differentiable in the colours. Needs :attr:`static`."""
+        if not self.static:
+            raise RuntimeError("backdrop() needs fixed background geometry (learn_scales=False)")
+        colours = self.colours()
+        maps = []
+        for v in range(len(world_to_cam)):
+            pixel, splat, weight, constant = self._view_backdrop(world_to_cam[v], K[v], width, height, num_labels)
+            colour = colours.new_zeros(width * height, 3).index_add(0, pixel, weight[:, None] * colours[splat])
+            maps.append(torch.cat([colour.reshape(height, width, 3), constant[0]], dim=-1))
+        return torch.stack(maps)

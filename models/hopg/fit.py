@@ -56,6 +56,9 @@ class RigidFitConfig:
     """Splats on the background sphere (0: no background field)."""
     background_radius: float = 10.0
     """Radius of the background sphere, metres."""
+    background_learn_scales: bool = False
+    """Optimise the background splat sizes (then it is rendered with the object every step,
+    ~10x slower at 128 px); fixed sizes make it a precomputed backdrop."""
     lpips_weights: str | None = None
     """Local LPIPS weights file; LPIPS is off (and reported so) without it."""
     backend: Backend = "auto"
@@ -106,14 +109,17 @@ def fit_rigid_scene(images: np.ndarray | Tensor, K: np.ndarray | Tensor, world_t
     target = target.float() / 255.0 if target.dtype == torch.uint8 else target.float()
     F_, V, H, W = target.shape[:4]
     w2c, Ks = f32(world_to_cam), f32(K)
-    obj = ObjectField(f32(points), f32(normals), f32(colours).clamp(0.02, 0.98),
-                      torch.as_tensor(np.asarray(initial_poses) if not isinstance(initial_poses, Tensor) else initial_poses,
-                                      dtype=torch.float64).to(device),
-                      appearance=cfg.appearance, sh_degree=cfg.sh_degree)
+    with torch.random.fork_rng(devices=[]):  # initial weights (specular MLP) from the seed alone
+        torch.manual_seed(cfg.seed)
+        obj = ObjectField(f32(points), f32(normals), f32(colours).clamp(0.02, 0.98),
+                          torch.as_tensor(np.asarray(initial_poses) if not isinstance(initial_poses, Tensor)
+                                          else initial_poses, dtype=torch.float64).to(device),
+                          appearance=cfg.appearance, sh_degree=cfg.sh_degree)
     background = None
     if cfg.background_splats > 0:
         centre = camera_centres(w2c).mean(0)
-        background = BackgroundField(centre, cfg.background_radius, cfg.background_splats)
+        background = BackgroundField(centre, cfg.background_radius, cfg.background_splats,
+                                     learn_scales=cfg.background_learn_scales)
     lpips_loss, lpips_report = lpips_status(cfg.lpips_weights)
     frozen = () if cfg.optimise_poses else ("pose_rotation", "pose_translation")
 

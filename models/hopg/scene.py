@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from .fields import BackgroundField, ObjectField, Splats
-from .render import Backend, RenderOutput, render
+from .render import Backend, RenderOutput, render, resolve_backend
 
 #: Display transfer: the captures store sRGB-like gamma-encoded colour (linear^(1/2.2)).
 DISPLAY_GAMMA = 2.2
@@ -36,15 +36,25 @@ def render_rigid_frame(obj: ObjectField, background: BackgroundField | None, fra
                        K: Tensor, width: int, height: int, backend: Backend = "auto") -> FrameRender:
     """Render frame ``frame`` of the object (posed) and the static background in V views.
 
+    A background with fixed geometry is composited as a precomputed backdrop under the object
+    (the joint render's maps exactly, since it lies behind the object; the median depth and
+    distortion to a close approximation, see ``composite.under``); with learnable sizes, or on
+    gsplat, it is rendered together with the object.
+
     Args:
         world_to_cam: [V, 4, 4]; K: [V, 3, 3] (same dtype/device as the fields).
     """
     parts = [obj.splats(frame, camera_centres(world_to_cam))]
+    device = world_to_cam.device
+    backdrop = None
     if background is not None:
-        parts.append(background.splats(len(world_to_cam)))
+        if background.static and resolve_backend(backend, device) != "gsplat":
+            backdrop = background.backdrop(world_to_cam, K, width, height)
+        else:
+            parts.append(background.splats(len(world_to_cam)))
     s = Splats.cat(parts)
     out = render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, world_to_cam, K,
-                 width, height, backend=backend)
+                 width, height, backend=backend, backdrop=backdrop)
     return FrameRender(out, linear_to_display(out.color))
 
 

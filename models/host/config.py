@@ -81,6 +81,11 @@ class HOSTConfig:
     """Attention heads in the temporal trunks."""
     seg_classes: int = 4
     """Segmentation classes: 0 background, 1 left hand, 2 right hand, 3 object."""
+    translation_anchor: str = "none"
+    """none: hand and object translations are regressed from the time tokens alone (the paper);
+    points: the regressors predict an offset from the entity's centroid in the predicted point
+    map (softmax-class weighted over all views of the frame, detached), which a small model
+    trained briefly cannot infer from pooled tokens (benchmarks/RESULTS.md, HOST training)."""
 
     def __post_init__(self) -> None:
         problems = []
@@ -99,6 +104,8 @@ class HOSTConfig:
             problems.append(f"attention must be 'factorized' or 'global', got {self.attention!r}")
         if self.patch_embed not in ("conv", "dinov2"):
             problems.append(f"patch_embed must be 'conv' or 'dinov2', got {self.patch_embed!r}")
+        if self.translation_anchor not in ("none", "points"):
+            problems.append(f"translation_anchor must be 'none' or 'points', got {self.translation_anchor!r}")
         if self.camera_mlp_layers < 1:
             problems.append("camera_mlp_layers must be >= 1")
         if problems:
@@ -159,7 +166,7 @@ PRESETS: dict[str, HOSTConfig] = {
         image_size=64, patch_size=8, width=128, heads=2, depth=4, dpt_taps=(0, 1, 2, 3),
         dpt_features=48, dpt_out_channels=(24, 48, 96, 96), dpt_shared=True, dpt_chunk_images=64,
         patch_embed="conv", freeze_patch_embed=False, pose_dim=128, pose_trunk_depth=1,
-        pose_trunk_heads=4, layerscale_init=0.1,
+        pose_trunk_heads=4, layerscale_init=0.1, translation_anchor="points",
     ),
 }
 

@@ -60,3 +60,20 @@ def depth_to_world_points(depth: torch.Tensor, K: torch.Tensor, world_to_cam: to
 
 
 __all__ = ["scale_intrinsics", "camera_centres", "pixel_rays_world", "depth_to_world_points"]
+
+
+def class_centroids(points: torch.Tensor, seg_logits: torch.Tensor, prior_pixels: float = 1.0) -> torch.Tensor:
+    """Per-frame centroid of each class in a predicted world point map (no gradient).
+
+    points: [B, F, V, H, W, 3]; seg_logits: [B, F, V, C, H, W]. Each pixel counts with its class
+    probability, pooled over all views of the frame; ``prior_pixels`` of the frame's mean point
+    keep the centroid defined for a class nobody sees. Returns [B, F, C, 3].
+    """
+    with torch.no_grad():
+        dtype = torch.promote_types(points.dtype, torch.float32)  # bf16 -> fp32, fp64 stays
+        p = seg_logits.to(dtype).softmax(dim=3)
+        pts = points.to(dtype)
+        weighted = torch.einsum("bfvchw,bfvhwk->bfck", p, pts)
+        mass = p.sum(dim=(2, 4, 5))
+        scene = pts.mean(dim=(2, 3, 4))
+        return (weighted + prior_pixels * scene[:, :, None]) / (mass + prior_pixels)[..., None]

@@ -10,7 +10,7 @@ from torch import nn
 
 from .aggregator import Aggregator
 from .config import HOSTConfig
-from .geometry import scale_intrinsics
+from .geometry import class_centroids, scale_intrinsics
 from .heads import DenseHeads, PoseHeads
 from .rotations import matrix_to_axis_angle, rotation_6d_to_matrix
 
@@ -118,6 +118,11 @@ class HOST(nn.Module):
         grid = (self.config.grid, self.config.grid)
         dense = self.dense_heads(agg.taps, agg.specials, grid)
         pose = self.pose_heads(agg.last[:, :, :, 0])  # final time tokens [B, F, V, 2C]
+        if self.config.translation_anchor == "points":
+            anchors = class_centroids(dense["points"], dense["seg_logits"])  # [B, F, classes, 3]
+            for side, cls in zip(HAND_ORDER, (1, 2)):
+                pose[side]["trans"] = pose[side]["trans"] + anchors[:, :, cls].to(pose[side]["trans"].dtype)
+            pose["object"]["trans"] = pose["object"]["trans"] + anchors[:, :, 3].to(pose["object"]["trans"].dtype)
         hands = [pose[side] for side in HAND_ORDER]
         stack = lambda key: torch.stack([h[key] for h in hands], dim=2)  # noqa: E731
         return HOSTOutput(

@@ -53,6 +53,7 @@ def render(
     tile_size: int | None = None,
     max_pairs: int | None = None,
     checkpoint_batches: bool | None = None,
+    backdrop: Tensor | None = None,
 ) -> RenderOutput:
     """Render V views of N surfels; differentiable w.r.t. all float inputs.
 
@@ -78,6 +79,9 @@ def render(
         max_pairs: Pixel x splat pairs per vectorised batch (tile/dense memory knob).
         checkpoint_batches: Tile backend only: recompute batches in backward to
             save memory; None decides from the call's size (see ``render_tile``).
+        backdrop: Raw sums of splats behind all of these (e.g. a static background from
+            ``tile.static_backdrop``), composited under them: [V, H, W, C + 3 + L + 6].
+            Tile and dense backends only.
 
     Returns:
         :class:`RenderOutput` with [V, H, W(, ...)] maps: color, alpha, depth,
@@ -86,9 +90,11 @@ def render(
     """
     inp = prepare_inputs(
         means, quats, scales, opacities, colors, labels, world_to_cam, K, width, height,
-        background, near, far, num_labels,
+        background, near, far, num_labels, backdrop,
     )
     chosen = resolve_backend(backend, means.device)
+    if chosen == "gsplat" and backdrop is not None:
+        raise ValueError("the gsplat backend takes no backdrop: render the background splats with the others")
     if chosen == "gsplat":
         return render_gsplat(inp, tile_size=tile_size or 16)
     if chosen == "dense":

@@ -185,8 +185,25 @@ def splat_features(inp: RenderInputs, normals: Tensor, plane_dist: Tensor) -> Te
     )
 
 
+def under(raw: Tensor, backdrop: Tensor) -> Tensor:
+    """Raw sums of a front layer with a backdrop behind it, [..., F + RAW_EXTRA] each.
+
+    Every blended sum and the opacity are linear: front + T_front * back. The median depth is
+    the front's unless more than half the light passes the front (then the backdrop's, taken
+    at its own 0.5 crossing rather than at 0.5 / T_front). Distortion adds T_front^2 times the
+    backdrop's, leaving out front-back pairs; no HOPG loss uses it with a backdrop.
+    """
+    through = 1.0 - raw[..., -RAW_EXTRA]
+    linear = raw + through[..., None] * backdrop
+    median = torch.where((through > 0.5) & (backdrop[..., -2] > 0), backdrop[..., -2], raw[..., -2])
+    distortion = raw[..., -1] + through * through * backdrop[..., -1]
+    return torch.cat([linear[..., :-2], median[..., None], distortion[..., None]], dim=-1)
+
+
 def finalize(raw: Tensor, inp: RenderInputs, visible: Tensor) -> RenderOutput:
     """Turn raw sums [V, H, W, F + RAW_EXTRA] into the public output maps."""
+    if inp.backdrop is not None:
+        raw = under(raw, inp.backdrop)
     c, nl = inp.num_channels, inp.num_labels
     color_sum = raw[..., :c]
     normals = raw[..., c : c + 3]

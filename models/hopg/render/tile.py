@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from .composite import RAW_EXTRA, composite_fused, finalize, splat_features
+from .composite import RAW_EXTRA, composite, composite_fused, finalize, splat_features
 from .geometry import ProjectedSplats, project_splats, surfel_alpha
 from .types import GRAZING_COS, LOWPASS_VAR, RenderInputs, RenderOutput
 
@@ -126,6 +126,62 @@ def render_tile(
         .reshape(v, bins.tiles_y * ts, bins.tiles_x * ts, depth_dim)[:, : inp.height, : inp.width]
     )
     return finalize(img, inp, proj.valid)
+
+
+@torch.no_grad()
+def static_backdrop(inp: RenderInputs, tile_size: int = 4, max_pairs: int = 1 << 20
+                    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Splats with fixed geometry as a precomputed backdrop: colour weights and constant raw sums.
+
+    With the tile backend's own alphas and depth order, per (view, pixel): the blending weight
+    w = alpha_i T_i of every contributing splat (so the colour is ``sum_i w_i c_i`` for any
+    colours c), and the raw sums of everything that does not depend on colour (normals, label,
+    plane distance, opacity, depth, |n.r|, median depth, distortion). Passed to :func:`render`
+    as ``backdrop`` (colour channels prepended), the splats need not be rendered again.
+
+    Returns:
+        pixel: Flat ``view * H * W + y * W + x`` ids of the weights. [M] int64
+        splat: Splat ids in [0, N). [M] int64
+        weight: Blending weights (> 0). [M]
+        constant: Raw sums without the colour channels. [V, H, W, 3 + L + 1 + RAW_EXTRA]
+    """
+    proj = project_splats(inp)
+    v, n, c = inp.num_views, inp.num_splats, inp.num_channels
+    feats = splat_features(inp, proj.normals, proj.plane_dist)[..., c:].reshape(v * n, -1)
+    lin, prm = _pack_params(proj, inp.opacities)
+    kinv = torch.linalg.inv(inp.K)
+    bins = bin_splats(proj, tile_size, inp.width, inp.height)
+    n_tiles = bins.tiles_x * bins.tiles_y
+    npix = tile_size * tile_size
+    batches = _plan_batches(bins.counts, npix, max_pairs)
+    grid = feats.new_zeros(v * n_tiles, npix, feats.shape[-1] + RAW_EXTRA)
+    out_pix, out_splat, out_w = [], [], []
+    for tiles, ids, mask in zip(*_batch_indices(bins, batches)) if batches else ():
+        b, k = ids.shape
+        flat_ids = ids.reshape(-1)
+        pix = _tile_pixels(tiles, bins, tile_size, lin.dtype)
+        steep_min = GRAZING_COS * _ray_norms(kinv[tiles // n_tiles], pix)
+        ln = lin[flat_ids].reshape(b, k, 3, _LIN_OUT).permute(0, 2, 3, 1).reshape(b, 3, _LIN_OUT * k)
+        pr = prm[flat_ids].reshape(b, k, _PRM_DIM).transpose(1, 2)
+        alpha, z, ndotr = _eval_pairs(pix, steep_min[:, :, None], ln, pr.reshape(b, 4, 1, k).unbind(1), inp.near,
+                                      mask[:, None, :])
+        grid[tiles] = composite(alpha, z, ndotr, feats[flat_ids].reshape(b, k, -1), inp.near, inp.far)
+        log_t = torch.log1p(-alpha)
+        w = alpha * torch.exp(log_t.cumsum(-1) - log_t)  # [b, P, k], as composite weighs
+        x, y = pix[..., 0].long(), pix[..., 1].long()
+        inside = (x < inp.width) & (y < inp.height)  # tiles overhang the image's right/bottom edge
+        flat = (tiles // n_tiles)[:, None] * (inp.height * inp.width) + y * inp.width + x  # [b, P]
+        bi, pi, ki = ((w > 0) & inside[..., None]).nonzero(as_tuple=True)
+        out_pix.append(flat[bi, pi])
+        out_splat.append(ids[bi, ki] % n)
+        out_w.append(w[bi, pi, ki])
+    ts = tile_size
+    constant = (grid.reshape(v, bins.tiles_y, bins.tiles_x, ts, ts, -1).permute(0, 1, 3, 2, 4, 5)
+                .reshape(v, bins.tiles_y * ts, bins.tiles_x * ts, -1)[:, : inp.height, : inp.width])
+    if not out_pix:
+        empty = torch.zeros(0, dtype=torch.int64, device=inp.means.device)
+        return empty, empty, inp.means.new_zeros(0), constant
+    return torch.cat(out_pix), torch.cat(out_splat), torch.cat(out_w), constant
 
 
 def _tile_batch(

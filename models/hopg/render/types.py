@@ -52,6 +52,9 @@ class RenderInputs:
         near, far: Clip distances (metres) on camera z; also set the 2DGS
             distortion depth mapping.
         num_labels: Number of label channels rendered into ``label_alpha``.
+        backdrop: Raw sums of splats lying behind every input splat (a static
+            background), composited under the inputs' transmittance before
+            finalising; layout as :func:`composite.composite`'s output. [V, H, W, D] or None
     """
 
     means: Tensor
@@ -68,6 +71,7 @@ class RenderInputs:
     near: float
     far: float
     num_labels: int
+    backdrop: Tensor | None = None
 
     @property
     def num_views(self) -> int:
@@ -136,6 +140,7 @@ def prepare_inputs(
     near: float = 0.01,
     far: float = 100.0,
     num_labels: int = NUM_LABELS,
+    backdrop: Tensor | None = None,
 ) -> RenderInputs:
     """Check shapes/dtypes once so every backend can trust its inputs.
 
@@ -178,6 +183,8 @@ def prepare_inputs(
         background = background.to(dtype=dtype, device=device).expand(v, c)
     else:
         _expect(background, (v, c), "background")
+    if backdrop is not None:
+        _expect(backdrop, (v, int(height), int(width), c + 3 + num_labels + 1 + 5), "backdrop")
     quats = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return RenderInputs(
         means=means,
@@ -194,6 +201,7 @@ def prepare_inputs(
         near=float(near),
         far=float(far),
         num_labels=int(num_labels),
+        backdrop=backdrop,
     )
 
 

@@ -1,0 +1,64 @@
+"""The static background as a precomputed backdrop equals rendering it jointly with the object."""
+
+from __future__ import annotations
+
+import torch
+
+from models.hopg.fields import BackgroundField, ObjectField
+from models.hopg.render import render
+from models.hopg.render.tile import static_backdrop
+from models.hopg.render.types import prepare_inputs
+from models.hopg.scene import camera_centres, render_rigid_frame
+from models.hopg.sh import fibonacci_sphere
+from models.host.testing import ring_cameras
+
+SIZE = 32
+EXACT = ("color", "alpha", "depth", "pgsr_depth", "normals", "label_alpha")
+
+
+def scene(learn_scales: bool):
+    torch.manual_seed(0)
+    K, w2c = ring_cameras(3, SIZE, radius=0.6)
+    dirs = fibonacci_sphere(200, torch.float32)
+    obj = ObjectField(0.05 * dirs, dirs, torch.rand(200, 3) * 0.8 + 0.1, torch.eye(4, dtype=torch.float64)[None],
+                      appearance="baseline")
+    bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=400, learn_scales=learn_scales)
+    with torch.no_grad():
+        bg.colour_logit.copy_(torch.randn_like(bg.colour_logit))
+    return obj, bg, K, w2c
+
+
+def test_static_backdrop_reproduces_the_background_render() -> None:
+    _, bg, K, w2c = scene(False)
+    s = bg.splats(3)
+    out = render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, w2c, K, SIZE, SIZE, backend="tile")
+    pixel, splat, weight, constant = static_backdrop(
+        prepare_inputs(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, w2c, K, SIZE, SIZE))
+    colour = torch.zeros(3 * SIZE * SIZE, 3).index_add(0, pixel, weight[:, None] * bg.colours()[splat])
+    torch.testing.assert_close(colour.reshape(3, SIZE, SIZE, 3), out.color.detach(), atol=2e-6, rtol=1e-5)
+    torch.testing.assert_close(constant[..., :3], out.normals.detach(), atol=2e-6, rtol=1e-5)
+    torch.testing.assert_close(constant[..., 3:7], out.label_alpha.detach(), atol=2e-6, rtol=1e-5)
+
+
+def test_backdrop_equals_joint_rendering_in_every_map_and_gradient() -> None:
+    obj, bg_fast, K, w2c = scene(False)
+    _, bg_joint, _, _ = scene(True)
+    fast = render_rigid_frame(obj, bg_fast, 0, w2c, K, SIZE, SIZE, backend="tile").output
+    joint = render_rigid_frame(obj, bg_joint, 0, w2c, K, SIZE, SIZE, backend="tile").output
+    assert bg_fast.static and not bg_joint.static
+    for name in EXACT:
+        torch.testing.assert_close(getattr(fast, name), getattr(joint, name), atol=2e-5, rtol=1e-5, msg=name)
+    assert joint.alpha.min() > 0.9 and joint.label_alpha[..., 3].max() > 0.5  # sphere behind, object in front
+    # The median depth is exact wherever the object stops most of the light.
+    solid = (1 - fast.label_alpha[..., 3]) < 0.5
+    assert solid.any()
+    torch.testing.assert_close(fast.median_depth[solid], joint.median_depth[solid])
+    target = torch.rand_like(fast.color)
+    losses = [((o.color - target).abs().mean() + o.pgsr_depth.mean() + o.normals.abs().mean()) for o in (fast, joint)]
+    g_fast = torch.autograd.grad(losses[0], [bg_fast.colour_logit, obj.pose_translation, obj.pose_rotation])
+    g_joint = torch.autograd.grad(losses[1], [bg_joint.colour_logit, obj.pose_translation, obj.pose_rotation])
+    for a, b in zip(g_fast, g_joint):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
+    # Backdrops are built once per camera and reused.
+    render_rigid_frame(obj, bg_fast, 0, w2c[:2], K[:2], SIZE, SIZE, backend="tile")
+    assert len(bg_fast._weights) == 3
