@@ -135,6 +135,50 @@ def table(preset: str, device: torch.device, views: list[int], frames: int, reps
     return rows
 
 
+#: The tiny preset as first written (112 px, patch 14, C = 192, 6 blocks, one DPT decoder per
+#: output), kept as the baseline of the training-step benchmark.
+TINY_112 = dict(image_size=112, patch_size=14, width=192, heads=3, depth=6, dpt_taps=(1, 2, 4, 5), dpt_features=64,
+                dpt_out_channels=(32, 64, 128, 128), dpt_shared=False, translation_anchor="none")
+
+
+def training_step_seconds(overrides: dict, views: int, frames: int, reps: int) -> tuple[float, int]:
+    """(best seconds of forward + HOSTLoss + backward + AdamW on one random chunk, parameters)."""
+    from models.host.losses import HOSTLoss, HOSTTargets
+
+    model = host_config("tiny", **overrides).setup().train()
+    S = model.config.image_size
+    chunk = random_chunk(1, frames, views, S)
+    targets = HOSTTargets(depth=torch.rand(1, frames, views, S, S) + 0.3, world_to_cam=chunk["world_to_cam"],
+                          masks=torch.randint(0, 4, (1, frames, views, S, S)), object_to_world=torch.eye(4).repeat(1, frames, 1, 1),
+                          hand_betas=torch.zeros(1, 2, 10), hand_pose=torch.zeros(1, frames, 2, 16, 3),
+                          hand_trans=torch.zeros(1, frames, 2, 3))
+    criterion, opt = HOSTLoss(), torch.optim.AdamW(model.parameters(), lr=1e-4)
+    best = float("inf")
+    for _ in range(reps + 1):  # the first is a warm-up
+        t0 = time.perf_counter()
+        loss = criterion(model(**chunk), targets).total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        best = min(best, time.perf_counter() - t0)
+    return best, sum(p.numel() for p in model.parameters())
+
+
+def training_table(reps: int) -> str:
+    header = ["preset", "V", "F", "parameters (M)", "step s", "vs 112 px preset"]
+    rows = []
+    for V in (4, 6):
+        before, n_before = training_step_seconds(TINY_112, V, 5, reps)
+        now, n_now = training_step_seconds({}, V, 5, reps)
+        rows.append(["tiny (112 px, C 192, 6 blocks, 3 DPT decoders; before)", str(V), "5", f"{n_before / 1e6:.2f}",
+                     f"{before:.2f}", "1.00x"])
+        rows.append(["tiny (64 px, C 128, 4 blocks, shared DPT; shipped)", str(V), "5", f"{n_now / 1e6:.2f}",
+                     f"{now:.2f}", f"{before / now:.2f}x faster"])
+        print(rows[-2], rows[-1])
+    return ("One training step (forward + HOSTLoss + backward + AdamW) on a random chunk, CPU, best of "
+            f"{reps} after a warm-up.\n\n" + markdown_table(header, rows))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -143,7 +187,14 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=5)
     parser.add_argument("--paper", action="store_true", default=None, help="also run the paper preset")
     parser.add_argument("--paper-views", type=int, nargs="+", default=None)
+    parser.add_argument("--train-step", action="store_true", help="only the training-step table (CPU)")
     args = parser.parse_args()
+    if args.train_step:
+        body = training_table(max(args.reps, 2))
+        print(body)
+        if not args.quick:
+            append_results("HOST tiny preset: training step (benchmarks/host.py --train-step)", body)
+        return
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda asked for, but torch sees no CUDA device")
     device = torch.device(args.device)

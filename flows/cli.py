@@ -374,7 +374,8 @@ def demo(
     size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 128,
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
 ) -> None:
-    """Synthesize a capture (with ground truth) as a landing folder, ingest it, print its summary."""
+    """Synthesize a capture (with ground truth) as a landing folder, ingest it, run HOST on it and
+    score HOST against the ground truth."""
     import shutil
     import time
 
@@ -390,14 +391,14 @@ def demo(
     landing = settings.landing_dir / "demo"
     shutil.rmtree(landing, ignore_errors=True)
     started = time.perf_counter()
-    typer.echo(f"1/2 synthesizing {views} cameras x {frames} frames at {size}x{size} (seed {seed}) "
+    typer.echo(f"1/3 synthesizing {views} cameras x {frames} frames at {size}x{size} (seed {seed}) "
                f"-> capture demo-synthetic + landing folder {landing}")
     truth = write_synthetic_capture(store, SynthConfig(views=views, frames=frames, size=size, seed=seed),
                                     "demo-synthetic", landing=landing, overwrite=True,
                                     progress=sys.stderr.isatty())
     typer.echo(f"    {truth.attrs['object_name']} ({truth.attrs['object_texture']}) held by two hands, "
                f"{time.perf_counter() - started:.1f} s")
-    typer.echo("2/2 ingesting the landing folder as a user's capture would be -> capture demo")
+    typer.echo("2/3 ingesting the landing folder as a user's capture would be -> capture demo")
     summary = ingest_capture(landing, store, Manifest(settings.manifest_dir), capture_id="demo",
                              overwrite=True, progress=sys.stderr.isatty())
     ingested = store.open("demo")
@@ -407,7 +408,22 @@ def demo(
     print_capture_info("demo")
     typer.echo(f"video round trip: PSNR {psnr:.1f} dB against the rendered frames; ground truth "
                f"(masks, depth, albedo, poses, hand parameters) is in capture demo-synthetic")
-    typer.echo(f"done in {time.perf_counter() - started:.1f} s. Next: `hostpg ls`, `hostpg info demo-synthetic`")
+    from storage.asset_store import AssetStore
+    from tasks.host_evaluation import LABELS, score_host_outputs
+    from tasks.host_inference import infer_capture
+    from tasks.tracking_types import HOST_STAGE
+
+    typer.echo("3/3 HOST (shipped tiny model) over the capture in sliding windows of 5 frames")
+    t0 = time.perf_counter()
+    assets = AssetStore(settings.assets_dir)
+    host = infer_capture("demo", assets, store, device=settings.torch_device, progress=sys.stderr.isatty())
+    run = assets.open_run("demo", host["run_id"], mode="r")
+    scores = score_host_outputs(run.read_stage(HOST_STAGE), truth)
+    typer.echo(f"    {host['windows']} windows in {time.perf_counter() - t0:.1f} s -> {host['run_path']}/host")
+    for key, value in scores.values.items():
+        typer.echo(f"    {LABELS[key]:<40} {value:8.3f}")
+    typer.echo(f"done in {time.perf_counter() - started:.1f} s. Next: `hostpg ls`, `hostpg info demo-synthetic`, "
+               "`hostpg track demo`")
 
 
 if __name__ == "__main__":

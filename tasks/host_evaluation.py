@@ -106,8 +106,10 @@ def evaluate_capture(model, capture: Capture, prior: TrainingPrior, views: Seque
     return score_host_outputs(group, capture, prior)
 
 
-def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior) -> CaptureMetrics:
-    """Score a ``host/`` group (tasks/host_inference.py's layout) against the capture's gt/."""
+def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior | None = None) -> CaptureMetrics:
+    """Score a ``host/`` group (tasks/host_inference.py's layout) against ``capture``'s gt/ (the
+    capture HOST ran on, or a synthetic original with the same cameras and frames); baselines
+    only with a ``prior``."""
     S = int(group["depth"].shape[-1])
     view_ids = list(group.attrs.get("view_ids", range(capture.n_views)))
     gt = CaptureTensors.load(capture, S)
@@ -120,7 +122,8 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
     m.values["hand_iou"] = float(np.nanmean([_iou(labels == c, gt_masks == c) for c in (1, 2)]))
     fg = (gt_masks > 0) & (gt_depth > 0)
     m.values["depth_absrel"] = float(np.mean(np.abs(depth[fg] - gt_depth[fg]) / gt_depth[fg]))
-    m.baselines["depth_absrel"] = float(np.mean(np.abs(prior.depth - gt_depth[fg]) / gt_depth[fg]))
+    if prior is not None:
+        m.baselines["depth_absrel"] = float(np.mean(np.abs(prior.depth - gt_depth[fg]) / gt_depth[fg]))
     windows, _ = read_host_predictions(group, capture.capture_id)
     poses = np.asarray(capture.group["gt"]["object_to_world"][:], np.float64)
     rot_err, trans_err, base_trans = [], [], []
@@ -131,13 +134,15 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
             if k > 0:
                 rot_err.append(_geodesic_deg(windows.rotations[w, k], true_rel))
             trans_err.append(np.linalg.norm(windows.translations[w, k] - poses[f, :3, 3]))
-            base_trans.append(np.linalg.norm(prior.object_translation - poses[f, :3, 3]))
+            if prior is not None:
+                base_trans.append(np.linalg.norm(prior.object_translation - poses[f, :3, 3]))
     base_rot = [_geodesic_deg(np.eye(3), poses[int(s) + k, :3, :3] @ poses[int(s), :3, :3].T)
                 for s in windows.window_starts for k in range(1, windows.window_size)]
     m.values["rotation_err_deg"] = float(np.mean(rot_err))
     m.baselines["rotation_err_deg"] = float(np.mean(base_rot))
     m.values["translation_err_mm"] = 1000 * float(np.mean(trans_err))
-    m.baselines["translation_err_mm"] = 1000 * float(np.mean(base_trans))
+    if prior is not None:
+        m.baselines["translation_err_mm"] = 1000 * float(np.mean(base_trans))
     present = gt.hand_present.numpy()
     errs = {"mpjpe_mm": [], "mpjpe_rr_mm": []}
     base = {"mpjpe_mm": [], "mpjpe_rr_mm": []}
@@ -150,15 +155,19 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
                           gt.hand_trans[sel, h].numpy())
         pred = _keypoints(side, group["hand_betas"][:][sel, h], group["hand_pose"][:][sel, h],
                           group["hand_trans"][:][sel, h])
-        mean = _keypoints(side, np.repeat(prior.hand_betas[h][None], n, 0), np.repeat(prior.hand_pose[h][None], n, 0),
-                          np.repeat(prior.hand_trans[h][None], n, 0))
-        for out, p in ((errs, pred), (base, mean)):
+        pairs = [(errs, pred)]
+        if prior is not None:
+            pairs.append((base, _keypoints(side, np.repeat(prior.hand_betas[h][None], n, 0),
+                                           np.repeat(prior.hand_pose[h][None], n, 0),
+                                           np.repeat(prior.hand_trans[h][None], n, 0))))
+        for out, p in pairs:
             out["mpjpe_mm"].append(np.linalg.norm(p - true, axis=-1).reshape(-1))
             rr = (p - p[:, :1]) - (true - true[:, :1])
             out["mpjpe_rr_mm"].append(np.linalg.norm(rr, axis=-1).reshape(-1))
     for key in errs:
         if errs[key]:
             m.values[key] = 1000 * float(np.mean(np.concatenate(errs[key])))
+        if base[key]:
             m.baselines[key] = 1000 * float(np.mean(np.concatenate(base[key])))
     return m
 

@@ -13,7 +13,7 @@ from flows.cli import app
 from conftest import make_landing
 
 runner = CliRunner()
-COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo"]
+COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval"]
 
 
 def test_console_script_help_lists_every_command() -> None:

@@ -1,0 +1,299 @@
+"""Collision detection, the penetration loss and the offline collision phase (HOPG supplementary B.2).
+
+For query points p_q (hand vertices) against a closed reference surface:
+
+1. containment: M_q = 1 when p_q lies inside the reference (ray parity over 3
+   rays, open3d RaycastingScene / Embree, CPU);
+2. correspondence: p_ref = the nearest reference surface point, n = the unit
+   *outward* normal of the reference triangle it lies on;
+3. loss: L = sum_q M_q ((p_q - p_ref) . n)^2.
+
+Sign convention: n points out of the reference, so a penetrating point has
+(p_q - p_ref) . n < 0 and its magnitude is the penetration depth when p_ref
+lies inside a triangle; the gradient moves p_q out along n. The paper's text
+projects on the query vertex normal; the reference normal is used here because
+it measures depth directly and needs no normals on the query side (self
+collision queries a convex hull). Steps 1-2 are recomputed from detached
+positions at every call and are not differentiated; L is differentiable in p_q.
+
+Pairs covered: hand-object (:func:`collision_loss` with the object mesh),
+hand-hand (:func:`hand_hand_loss`, each hand against the other's closed mesh)
+and self-collision (:func:`self_collision_loss`): the vertices of a segment are
+tested against the convex hull of every segment it is not adjacent to
+(``non_adjacent_part_pairs``). Finger segments are near-convex, and in every
+pose preset of the built-in hand no vertex lies in the hull of a non-adjacent
+segment, so the hull is a sound closed proxy that is cheap to rebuild each step.
+
+:func:`resolve_collisions` is the offline phase: Adam on pose deltas only.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import torch
+import trimesh
+from torch import Tensor
+
+from .model import non_adjacent_part_pairs
+
+
+# ---------------------------------------------------------------------------
+# reference surfaces and queries
+# ---------------------------------------------------------------------------
+@dataclass
+class SurfaceQuery:
+    """Per query point: inside [Q] bool, nearest [Q, 3] surface point, normal [Q, 3] (outward, unit),
+    depth [Q] metres (distance to the surface for inside points, 0 outside)."""
+
+    inside: np.ndarray
+    nearest: np.ndarray
+    normal: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def max_depth(self) -> float:
+        return float(self.depth.max()) if self.depth.size else 0.0
+
+
+def _numpy(x: np.ndarray | Tensor, dtype) -> np.ndarray:
+    if isinstance(x, Tensor):
+        x = x.detach().cpu().numpy()
+    return np.ascontiguousarray(x, dtype=dtype)
+
+
+def _closed(faces: np.ndarray) -> bool:
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    return bool((counts == 2).all())
+
+
+class ReferenceSurface:
+    """A closed triangle mesh prepared for containment and nearest-point queries.
+
+    vertices [V, 3], faces [F, 3]. Faces are re-wound when the mesh is oriented
+    inward (negative signed volume), so normals always point out. Raises
+    ValueError naming ``label`` when the mesh is not closed (containment by ray
+    parity is undefined for open meshes).
+    """
+
+    def __init__(self, vertices: np.ndarray | Tensor, faces: np.ndarray | Tensor, label: str = "reference",
+                 check_closed: bool = True) -> None:
+        v, f = _numpy(vertices, np.float64), _numpy(faces, np.int64)
+        if f.ndim != 2 or f.shape[0] == 0:
+            raise ValueError(f"{label}: no faces")
+        if check_closed and not _closed(f):
+            raise ValueError(f"{label}: mesh is not closed (some edges are not shared by exactly two faces)")
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        if np.einsum("ij,ij->", a, np.cross(b, c)) < 0:  # 6 x signed volume
+            f = f[:, [0, 2, 1]]
+            b, c = c, b
+        n = np.cross(b - a, c - a)
+        self.label = label
+        self.vertices, self.faces = v, f
+        self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
+
+    @classmethod
+    def of(cls, mesh: "ReferenceSurface | trimesh.Trimesh | tuple", label: str = "reference") -> "ReferenceSurface":
+        """Accept a ReferenceSurface, a trimesh.Trimesh or a (vertices, faces) pair."""
+        if isinstance(mesh, ReferenceSurface):
+            return mesh
+        if isinstance(mesh, trimesh.Trimesh):
+            return cls(mesh.vertices, mesh.faces, label)
+        vertices, faces = mesh
+        return cls(vertices, faces, label)
+
+    def query(self, points: np.ndarray | Tensor) -> SurfaceQuery:
+        """Containment, nearest surface point and its normal for points [Q, 3] (no gradient)."""
+        p = _numpy(points, np.float64).reshape(-1, 3)
+        if p.shape[0] == 0:
+            z = np.zeros((0, 3))
+            return SurfaceQuery(np.zeros(0, bool), z, z, np.zeros(0))
+        q = o3d.core.Tensor(p.astype(np.float32))
+        threads = torch.get_num_threads()  # stay within the caller's CPU budget
+        inside = self.scene.compute_occupancy(q, nthreads=threads, nsamples=3).numpy().astype(bool)
+        closest = self.scene.compute_closest_points(q, nthreads=threads)
+        nearest = closest["points"].numpy().astype(np.float64)
+        normal = self.face_normals[closest["primitive_ids"].numpy().astype(np.int64)]
+        depth = np.where(inside, np.linalg.norm(p - nearest, axis=1), 0.0)
+        return SurfaceQuery(inside=inside, nearest=nearest, normal=normal, depth=depth)
+
+
+# ---------------------------------------------------------------------------
+# losses
+# ---------------------------------------------------------------------------
+def penetration_loss(points: Tensor, query: SurfaceQuery) -> Tensor:
+    """sum_q M_q ((p_q - p_ref) . n)^2 in m^2. points: [Q, 3] (differentiable); query from the same points."""
+    mask = torch.as_tensor(query.inside, device=points.device)
+    if not bool(mask.any()):
+        return points.sum() * 0.0
+    p = points[mask]
+    ref = torch.as_tensor(query.nearest[query.inside], dtype=points.dtype, device=points.device)
+    n = torch.as_tensor(query.normal[query.inside], dtype=points.dtype, device=points.device)
+    return (((p - ref) * n).sum(-1) ** 2).sum()
+
+
+def collision_loss(points: Tensor, reference: ReferenceSurface) -> tuple[Tensor, SurfaceQuery]:
+    """Penetration loss of points [Q, 3] against a reference surface, with the query used."""
+    query = reference.query(points)
+    return penetration_loss(points, query), query
+
+
+def hand_hand_loss(vertices_a: Tensor, faces_a: Tensor, vertices_b: Tensor, faces_b: Tensor
+                   ) -> tuple[Tensor, float]:
+    """Both hands' vertices against the other's closed mesh. [V, 3] each -> (loss, max depth m)."""
+    loss_a, qa = collision_loss(vertices_a, ReferenceSurface(vertices_b, faces_b, "hand b"))
+    loss_b, qb = collision_loss(vertices_b, ReferenceSurface(vertices_a, faces_a, "hand a"))
+    return loss_a + loss_b, max(qa.max_depth, qb.max_depth)
+
+
+def self_collision_loss(vertices: Tensor, part_labels: Tensor, pairs: list[tuple[int, int]] | None = None,
+                        parents: list[int] | None = None) -> tuple[Tensor, float]:
+    """Vertices of each segment against the convex hull of every non-adjacent segment.
+
+    vertices [V, 3]; part_labels [V]; pairs default to
+    ``non_adjacent_part_pairs(parents)``. Returns (loss m^2, max depth m).
+    """
+    if pairs is None:
+        if parents is None:
+            raise ValueError("self_collision_loss needs the segment pairs or the joint parents")
+        pairs = non_adjacent_part_pairs(parents)
+    labels = part_labels.cpu().numpy()
+    v_np = vertices.detach().cpu().double().numpy()
+    loss = vertices.sum() * 0.0
+    worst = 0.0
+    for s in sorted({x for pair in pairs for x in pair}):
+        partners = [b for a, b in pairs if a == s] + [a for a, b in pairs if b == s]
+        members = labels == s
+        if members.sum() < 4 or not partners:
+            continue
+        hull = trimesh.convex.convex_hull(v_np[members])
+        ref = ReferenceSurface(hull.vertices, hull.faces, f"hull of segment {s}")
+        idx = torch.as_tensor(np.nonzero(np.isin(labels, partners))[0], device=vertices.device)
+        part_loss, q = collision_loss(vertices[idx], ref)
+        loss = loss + part_loss
+        worst = max(worst, q.max_depth)
+    return loss, worst
+
+
+# ---------------------------------------------------------------------------
+# offline collision phase
+# ---------------------------------------------------------------------------
+@dataclass
+class CollisionReport:
+    """Outcome of :func:`resolve_collisions` (lengths in millimetres)."""
+
+    max_penetration_before_mm: float
+    max_penetration_after_mm: float
+    penetrating_vertices_before: int
+    penetrating_vertices_after: int
+    self_penetration_before_mm: float
+    self_penetration_after_mm: float
+    mean_displacement_mm: float
+    max_displacement_mm: float
+    iterations: int
+    seconds: float
+
+
+def _as_batch(x: Tensor, tail: tuple[int, ...]) -> Tensor:
+    return x.reshape((1,) + tail)
+
+
+def resolve_collisions(hand_model, betas: Tensor, pose: Tensor, transl: Tensor, reference_mesh,
+                       iterations: int = 100, lr: float = 5e-3, prior_weight: float = 1e-2,
+                       displacement_weight: float = 1.0,
+                       self_collision: bool = False, translation_scale: float = 0.1
+                       ) -> tuple[Tensor, Tensor, CollisionReport]:
+    """Push one hand out of a reference mesh by optimising pose deltas only (Adam).
+
+    hand_model: a :class:`~models.hand.model.HandModel` (or anything called the
+    same way with ``.faces``, ``.part_labels``, ``.parents``); betas [10] or
+    [1, 10]; pose [16, 3], [1, 16, 3] or [1, 48]; transl [3] or [1, 3];
+    reference_mesh: closed object mesh (trimesh, (vertices, faces) or
+    :class:`ReferenceSurface`), or None for self-collision only.
+
+    Unknowns: deltas of the global rotation (3), the 15 local joint rotations
+    (45) and the translation (3, in units of ``translation_scale`` metres so one
+    learning rate suits radians and metres: 5e-3 moves ~0.5 mm per step at a
+    hand's length). Objective, minimised with Adam and a learning rate decayed
+    linearly to 10%::
+
+        penetration loss (mm^2)
+        + prior_weight * ||deltas||^2                       (small L2 prior)
+        + displacement_weight * mean_v ||v - v_start||^2    (mm^2)
+
+    The displacement term is what keeps the fix local: Adam's steps are about
+    ``lr`` for every parameter whatever its gradient, so without it the global
+    rotation and translation (which move all vertices) travel as far as the
+    finger joint that actually needs to move. The iterate with the smallest
+    penetration (ties: the smallest prior) is returned, so the result is never
+    worse than the start. Returns (pose, transl, report) in the shapes given.
+    """
+    t0 = time.perf_counter()
+    if reference_mesh is None and not self_collision:
+        raise ValueError("resolve_collisions: nothing to resolve (no reference mesh and self_collision=False)")
+    reference = None if reference_mesh is None else ReferenceSurface.of(reference_mesh, "object")
+    dt = pose.dtype
+    b = _as_batch(betas.detach(), (-1,))
+    p0 = _as_batch(pose.detach(), (16, 3))
+    t_0 = _as_batch(transl.detach(), (3,))
+    labels, parents = hand_model.part_labels, list(hand_model.parents)
+    pairs = non_adjacent_part_pairs(parents)
+    d_pose = torch.zeros_like(p0, requires_grad=True)
+    d_tr = torch.zeros_like(t_0, requires_grad=True)
+    opt = torch.optim.Adam([d_pose, d_tr], lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(iterations, 1))
+    start = None
+
+    def evaluate() -> tuple[Tensor, Tensor, float, int, float]:
+        verts = hand_model(b, p0 + d_pose, t_0 + d_tr * translation_scale).vertices[0]
+        loss = verts.sum() * 0.0
+        depth, count, self_depth = 0.0, 0, 0.0
+        if reference is not None:
+            l_obj, q = collision_loss(verts, reference)
+            loss = loss + l_obj
+            depth, count = q.max_depth, int(q.inside.sum())
+        if self_collision:
+            l_self, self_depth = self_collision_loss(verts, labels, pairs)
+            loss = loss + l_self
+        return verts, loss * 1e6, depth, count, self_depth  # m^2 -> mm^2
+
+    best = None
+    for k in range(iterations + 1):
+        verts, pen, depth, count, self_depth = evaluate()
+        if start is None:
+            start = (verts.detach().clone(), depth, count, self_depth)
+        moved = ((verts - start[0]) * 1e3).pow(2).sum(-1).mean()  # mean squared displacement, mm^2
+        prior = prior_weight * ((d_pose ** 2).sum() + (d_tr ** 2).sum()) + displacement_weight * moved
+        score = (max(depth, self_depth), float(prior.detach()))
+        if best is None or score < best[0]:
+            best = (score, d_pose.detach().clone(), d_tr.detach().clone(), verts.detach().clone(), depth, count,
+                    self_depth)
+        if k == iterations:
+            break
+        opt.zero_grad()
+        (pen + prior).backward()
+        opt.step()
+        sched.step()
+    _, bp, bt, bv, depth, count, self_depth = best
+    disp = (bv - start[0]).norm(dim=-1)
+    report = CollisionReport(
+        max_penetration_before_mm=start[1] * 1e3, max_penetration_after_mm=depth * 1e3,
+        penetrating_vertices_before=start[2], penetrating_vertices_after=count,
+        self_penetration_before_mm=start[3] * 1e3, self_penetration_after_mm=self_depth * 1e3,
+        mean_displacement_mm=float(disp.mean()) * 1e3, max_displacement_mm=float(disp.max()) * 1e3,
+        iterations=iterations, seconds=time.perf_counter() - t0)
+    new_pose = (p0 + bp).to(dt).reshape(pose.shape)
+    new_tr = (t_0 + bt * translation_scale).to(transl.dtype).reshape(transl.shape)
+    return new_pose, new_tr, report
+
+
+__all__ = [
+    "SurfaceQuery", "ReferenceSurface", "penetration_loss", "collision_loss", "hand_hand_loss",
+    "self_collision_loss", "CollisionReport", "resolve_collisions",
+]
