@@ -248,7 +248,7 @@ def track_capture(capture: str | Capture, assets: AssetStore, captures: CaptureS
         "pgo_outlier_windows": int(outputs.pgo.window_outlier.sum()),
         "icp_rejected_frames": int(icp.flagged(FLAG_REJECTED).sum()),
         "degenerate_frames": int(icp.flagged(FLAG_DEGENERATE).sum()),
-        "ambiguous": outputs.ambiguous, "icp_fitness_median": float(np.nanmedian(icp.fitness)),
+        "ambiguous": outputs.ambiguous, "icp_fitness_median": float(np.nanmedian(icp.fitness)) if np.isfinite(icp.fitness).any() else float("nan"),
         "cloud_points": len(icp.cloud), "mesh_vertices": int(len(outputs.mesh.vertices)),
         "mesh_faces": int(len(outputs.mesh.faces)), "mesh_ply": str(ply) if ply else "(empty mesh)",
     }
