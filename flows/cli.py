@@ -295,6 +295,7 @@ def host_eval(
     device: Annotated[Optional[str], typer.Option(help="cpu | cuda (default: settings).")] = None,
 ) -> None:
     """Held-out HOST metrics (mask IoU, depth AbsRel, object pose, hand MPJPE) next to trivial baselines."""
+    from models.host.data import evenly_spaced_views
     from storage.capture_store import CaptureStore
     from tasks.host_evaluation import evaluate_model, markdown_table
     from tasks.host_inference import InferenceError, resolve_model
@@ -312,7 +313,7 @@ def host_eval(
     if missing:
         _fail(f"training captures for the baselines are missing: {missing[:5]}{' ...' if len(missing) > 5 else ''}")
     n_views = store.open(eval_ids[0]).n_views
-    view_ids = None if views in (0, n_views) else [round(i * n_views / views) % n_views for i in range(views)]
+    view_ids = None if views in (0, n_views) else evenly_spaced_views(n_views, views)
     results, summary = evaluate_model(path, store, eval_ids, train_ids, views=view_ids,
                                       device=device or settings.torch_device)
     typer.echo(f"{path.name} on {', '.join(eval_ids)} ({views or n_views} views)\n")

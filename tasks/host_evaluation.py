@@ -28,7 +28,7 @@ import zarr
 
 from models.hand import hand_model
 from models.host.checkpoint import load_checkpoint
-from models.host.data import CaptureTensors
+from models.host.data import ground_truth_maps
 from storage.capture_store import Capture, CaptureStore
 from tasks.host_inference import InferenceConfig, run_inference
 from tasks.tracking_types import read_host_predictions
@@ -112,9 +112,8 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
     only with a ``prior``."""
     S = int(group["depth"].shape[-1])
     view_ids = list(group.attrs.get("view_ids", range(capture.n_views)))
-    gt = CaptureTensors.load(capture, S)
-    gt_masks = gt.masks[view_ids].transpose(0, 1).numpy()  # [N, V, S, S]
-    gt_depth = gt.depth[view_ids].transpose(0, 1).numpy()
+    depth_maps, mask_maps = ground_truth_maps(capture, S, view_ids)  # [V, N, S, S]
+    gt_masks, gt_depth = mask_maps.transpose(0, 1).numpy(), depth_maps.transpose(0, 1).numpy()
     labels = np.asarray(group["seg_prob"][:], np.float32).argmax(axis=2)  # [N, V, S, S]
     depth = np.asarray(group["depth"][:])
     m = CaptureMetrics(capture.capture_id, len(view_ids))
@@ -143,7 +142,10 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
     m.values["translation_err_mm"] = 1000 * float(np.mean(trans_err))
     if prior is not None:
         m.baselines["translation_err_mm"] = 1000 * float(np.mean(base_trans))
-    present = gt.hand_present.numpy()
+    hands = capture.group["gt"]["hands"]
+    present, betas = np.asarray(hands["present"][:], bool), np.asarray(hands["betas"][:])
+    true_pose, true_trans = np.asarray(hands["pose"][:]), np.asarray(hands["trans"][:])
+    pred_betas, pred_pose, pred_trans = (np.asarray(group[k][:]) for k in ("hand_betas", "hand_pose", "hand_trans"))
     errs = {"mpjpe_mm": [], "mpjpe_rr_mm": []}
     base = {"mpjpe_mm": [], "mpjpe_rr_mm": []}
     for h, side in enumerate(SIDES):
@@ -151,10 +153,8 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
         if not sel.any():
             continue
         n = int(sel.sum())
-        true = _keypoints(side, gt.hand_betas[h].expand(n, 10).numpy(), gt.hand_pose[sel, h].numpy(),
-                          gt.hand_trans[sel, h].numpy())
-        pred = _keypoints(side, group["hand_betas"][:][sel, h], group["hand_pose"][:][sel, h],
-                          group["hand_trans"][:][sel, h])
+        true = _keypoints(side, np.repeat(betas[h][None], n, 0), true_pose[sel, h], true_trans[sel, h])
+        pred = _keypoints(side, pred_betas[sel, h], pred_pose[sel, h], pred_trans[sel, h])
         pairs = [(errs, pred)]
         if prior is not None:
             pairs.append((base, _keypoints(side, np.repeat(prior.hand_betas[h][None], n, 0),

@@ -18,7 +18,7 @@ from typing import Sequence
 import torch
 
 from models.host.config import host_config
-from models.host.data import CaptureTensors, ChunkSampler
+from models.host.data import CaptureTensors, ChunkSampler, SamplerConfig, evenly_spaced_views
 from models.host.losses import HOSTLoss
 from models.host.network import HOST
 from models.host.train import TrainConfig, TrainResult, train
@@ -68,13 +68,10 @@ def synthetic_captures(store: CaptureStore, seeds: Sequence[int], prefix: str,
 
 def validation_chunks(captures: list[CaptureTensors], frames: int, views: int = 6, per_capture: int = 2):
     """Fixed chunks (no jitter): evenly spaced windows and views, the same in every evaluation."""
-    from models.host.data import SamplerConfig
-
     sampler = ChunkSampler(captures, SamplerConfig(frames=frames, min_views=min(views, 4), max_views=views))
     chunks = []
     for cap in captures:
-        n_views = min(views, cap.n_views)
-        view_ids = [round(i * cap.n_views / n_views) % cap.n_views for i in range(n_views)]
+        view_ids = evenly_spaced_views(cap.n_views, views)
         for k in range(per_capture):
             start = round(k * (cap.n_frames - frames) / max(per_capture - 1, 1))
             chunks.append(sampler.chunk(cap, start, view_ids, jitter=False))

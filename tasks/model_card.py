@@ -23,7 +23,7 @@ def write_model_card(checkpoint: Path, log_jsonl: Path, evaluations: Sequence[Pa
     val = [r for r in rows if "val_total" in r]
     params = sum(v.numel() for v in state.values())
     lines = [
-        f"# HOST `{config.image_size} px` tiny model — `{checkpoint.name}`", "",
+        f"# HOST {train.get('preset', '')} model ({config.image_size} px) — `{checkpoint.name}`", "",
         f"- Parameters: {params / 1e6:.2f} M ({checkpoint.stat().st_size / 1e6:.1f} MB file, fp32).",
         f"- Trained: {meta.get('steps')} steps in {meta.get('wall_s', 0) / 3600:.2f} h on {machine}.",
         f"- Training data: {train.get('sampler', {})}; captures listed in the MLflow run "

@@ -61,4 +61,4 @@ def test_backdrop_equals_joint_rendering_in_every_map_and_gradient() -> None:
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
     # Backdrops are built once per camera and reused.
     render_rigid_frame(obj, bg_fast, 0, w2c[:2], K[:2], SIZE, SIZE, backend="tile")
-    assert len(bg_fast._weights) == 3
+    assert len(bg_fast._backdrops) == 3

@@ -180,7 +180,7 @@ class BackgroundField(nn.Module):
         else:
             self.register_buffer("log_scales", log_scales)
         self.colour_logit = nn.Parameter(torch.full((count, 3), float(logit(torch.tensor(colour))), dtype=dt, device=dev))
-        self._weights: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
+        self._backdrops: dict[tuple, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
 
     @property
     def num_gaussians(self) -> int:
@@ -209,12 +209,12 @@ class BackgroundField(nn.Module):
 
         key = (width, height, num_labels, tuple(world_to_cam.detach().cpu().double().flatten().tolist()),
                tuple(K.detach().cpu().double().flatten().tolist()))
-        if key not in self._weights:
+        if key not in self._backdrops:
             s = self.splats(1)
             inp = prepare_inputs(s.means, s.quats, s.scales, s.opacities, s.colors[0].detach(), s.labels,
                                  world_to_cam[None].detach(), K[None].detach(), width, height, num_labels=num_labels)
-            self._weights[key] = static_backdrop(inp)
-        return self._weights[key]
+            self._backdrops[key] = static_backdrop(inp)
+        return self._backdrops[key]
 
     def backdrop(self, world_to_cam: Tensor, K: Tensor, width: int, height: int, num_labels: int = 4) -> Tensor:
         """Raw sums of the background alone in V views, for ``render(..., backdrop=...)``:

@@ -62,6 +62,22 @@ def resize_nearest(maps: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(maps[:, None].float(), size=(size, size), mode="nearest")[:, 0].to(maps.dtype)
 
 
+def ground_truth_maps(capture: Capture, size: int, views: list[int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """gt/ depth and class masks of ``views`` (default all) at ``size``: [V, N, S, S] f32 and u8."""
+    views = list(range(capture.n_views)) if views is None else views
+    N = capture.n_frames
+    block = lambda name, v: torch.from_numpy(capture.ground_truth_block(name, 0, N, [v])[:, 0])  # noqa: E731
+    depth = torch.stack([resize_depth(block("depth", v).float(), size) for v in views])
+    masks = torch.stack([resize_nearest(block("masks", v), size) for v in views])
+    return depth, masks
+
+
+def evenly_spaced_views(n_views: int, count: int) -> list[int]:
+    """``count`` cameras spread evenly around a ring of ``n_views`` (all of them if count >= n_views)."""
+    count = min(count, n_views)
+    return [round(i * n_views / count) % n_views for i in range(count)]
+
+
 @dataclass
 class CaptureTensors:
     """One capture at network resolution. images [V, N, 3, S, S] u8; depth [V, N, S, S] f32;
@@ -100,18 +116,16 @@ class CaptureTensors:
         if missing:
             raise TrainingDataError(f"capture {cid!r}: gt/ lacks {', '.join(missing)}")
         V, N, H, W = capture.n_views, capture.n_frames, capture.height, capture.width
-        images, depth, masks = [], [], []
+        images = []
         for v in range(V):
             frames = torch.from_numpy(capture.chunk(0, N, [v])[:, 0]).permute(0, 3, 1, 2)  # [N, 3, H, W]
             small = resize_images(frames.float() / 255.0, size)
             images.append((small * 255.0).round().clamp(0, 255).to(torch.uint8))
-            block = lambda name: torch.from_numpy(capture.ground_truth_block(name, 0, N, [v])[:, 0])  # noqa: E731
-            depth.append(resize_depth(block("depth").float(), size))
-            masks.append(resize_nearest(block("masks"), size))
+        depth, masks = ground_truth_maps(capture, size)
         cams = capture.cameras
         hands = gt["hands"]
         return cls(
-            capture_id=cid, images=torch.stack(images), depth=torch.stack(depth), masks=torch.stack(masks),
+            capture_id=cid, images=torch.stack(images), depth=depth, masks=masks,
             K=scale_intrinsics(torch.from_numpy(cams.K).float(), size / W, size / H),
             world_to_cam=torch.from_numpy(cams.world_to_cam).float(),
             object_to_world=torch.from_numpy(np.asarray(gt["object_to_world"][:], np.float32)),
@@ -235,4 +249,4 @@ def collate(chunks: list[Batch]) -> Batch:
 
 
 __all__ = ["CaptureTensors", "SamplerConfig", "ChunkSampler", "Batch", "collate", "color_jitter",
-           "resize_images", "resize_depth", "resize_nearest", "TrainingDataError"]
+           "resize_images", "resize_depth", "resize_nearest", "ground_truth_maps", "evenly_spaced_views", "TrainingDataError"]

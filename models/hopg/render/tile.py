@@ -103,16 +103,7 @@ def render_tile(
         outs = []
         for tiles, ids, mask, ln, pr, ft in zip(tile_ids, gather_ids, masks, all_lin, all_prm, all_feats):
             b, k = ids.shape
-            pix = _tile_pixels(tiles, bins, tile_size, feats.dtype)
-            steep_min = GRAZING_COS * _ray_norms(kinv[tiles // n_tiles], pix)
-            args = (
-                pix,
-                steep_min,
-                ln.reshape(b, k, 3, _LIN_OUT).permute(0, 2, 3, 1).reshape(b, 3, _LIN_OUT * k),
-                pr.reshape(b, k, _PRM_DIM).transpose(1, 2),
-                ft.reshape(b, k, -1),
-                mask,
-            )
+            args = (*_batch_pairs(tiles, bins, tile_size, kinv, ln, pr, k), ft.reshape(b, k, -1), mask)
             if checkpoint_batches and torch.is_grad_enabled() and ln.requires_grad:
                 out = checkpoint(_tile_batch, *args, inp.near, inp.far, use_reentrant=False)
             else:
@@ -156,13 +147,10 @@ def static_backdrop(inp: RenderInputs, tile_size: int = 4, max_pairs: int = 1 <<
     batches = _plan_batches(bins.counts, npix, max_pairs)
     grid = feats.new_zeros(v * n_tiles, npix, feats.shape[-1] + RAW_EXTRA)
     out_pix, out_splat, out_w = [], [], []
-    for tiles, ids, mask in zip(*_batch_indices(bins, batches)) if batches else ():
+    for tiles, ids, mask in zip(*_batch_indices(bins, batches)):
         b, k = ids.shape
         flat_ids = ids.reshape(-1)
-        pix = _tile_pixels(tiles, bins, tile_size, lin.dtype)
-        steep_min = GRAZING_COS * _ray_norms(kinv[tiles // n_tiles], pix)
-        ln = lin[flat_ids].reshape(b, k, 3, _LIN_OUT).permute(0, 2, 3, 1).reshape(b, 3, _LIN_OUT * k)
-        pr = prm[flat_ids].reshape(b, k, _PRM_DIM).transpose(1, 2)
+        pix, steep_min, ln, pr = _batch_pairs(tiles, bins, tile_size, kinv, lin[flat_ids], prm[flat_ids], k)
         alpha, z, ndotr = _eval_pairs(pix, steep_min[:, :, None], ln, pr.reshape(b, 4, 1, k).unbind(1), inp.near,
                                       mask[:, None, :])
         grid[tiles] = composite(alpha, z, ndotr, feats[flat_ids].reshape(b, k, -1), inp.near, inp.far)
@@ -237,6 +225,20 @@ def _eval_pairs(
         steep=ndotr.detach() >= steep_min, mask=mask,
     )
     return alpha, z, ndotr
+
+
+def _batch_pairs(tiles: Tensor, bins: TileBins, tile_size: int, kinv: Tensor, lin_rows: Tensor, prm_rows: Tensor,
+                 k: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-batch inputs of :func:`_eval_pairs` for tiles [B] with padded K-splat lists.
+
+    lin_rows [B * K, 3, 6] and prm_rows [B * K, 4] are the gathered ``_pack_params`` rows. Returns
+    pixels [B, P, 3], steep_min [B, P], lin [B, 3, 6 K] and prm [B, 4, K].
+    """
+    b = tiles.shape[0]
+    pix = _tile_pixels(tiles, bins, tile_size, lin_rows.dtype)
+    steep_min = GRAZING_COS * _ray_norms(kinv[tiles // (bins.tiles_x * bins.tiles_y)], pix)
+    lin = lin_rows.reshape(b, k, 3, _LIN_OUT).permute(0, 2, 3, 1).reshape(b, 3, _LIN_OUT * k)
+    return pix, steep_min, lin, prm_rows.reshape(b, k, _PRM_DIM).transpose(1, 2)
 
 
 def _tile_pixels(tiles: Tensor, bins: TileBins, tile_size: int, dtype: torch.dtype) -> Tensor:
