@@ -23,10 +23,10 @@ import torch
 
 from models.hopg.evaluate import albedo_psnr, heldout_psnr, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
-from models.hopg.fit import RigidFitConfig, fit_rigid_scene, photometric_loss
+from models.hopg.fit import FitConfig, fit_scene, photometric_loss
 from models.hopg.losses import LossWeights, normal_depth_consistency, pose_smoothness
 from models.hopg.optim import build_optimizer
-from models.hopg.scene import camera_centres, render_rigid_frame
+from models.hopg.scene import camera_centres, render_frame
 from results import append_results, markdown_table
 from tasks.hopg_problem import HELD_OUT, Problem, build_problem
 
@@ -51,21 +51,21 @@ def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: 
         t0 = time.perf_counter()
         opt.zero_grad()
         for f in range(5):
-            r = render_rigid_frame(obj, bg, f, w2c[train], K[train], W, H)
+            r = render_frame(obj, bg, f, w2c[train], K[train], W, H)
             loss = photometric_loss(r.image, target[f, train], w) + w.normal * normal_depth_consistency(
                 r.output.normals, r.output.pgsr_depth, r.output.alpha, K[train])
             (loss / 5).backward()
-        (w.smooth * pose_smoothness(obj.poses(torch.arange(5)))).backward()
+        (w.smooth * pose_smoothness(obj.poses(torch.arange(5)), obj.means.detach())).backward()
         opt.step()
         best = min(best, time.perf_counter() - t0)
     return build, best
 
 
 def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int, views_per_frame: int) -> dict:
-    cfg = RigidFitConfig(steps=steps, views_per_frame=views_per_frame, appearance=appearance, lr_final_factor=0.3,
+    cfg = FitConfig(steps=steps, views_per_frame=views_per_frame, appearance=appearance, lr_final_factor=0.3,
                          background_splats=1000, pose_warmup_steps=min(10, steps // 5), backend="tile")
     t0 = time.perf_counter()
-    res = fit_rigid_scene(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+    res = fit_scene(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
                           problem.normals, problem.colours, train, cfg)
     seconds = time.perf_counter() - t0
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731

@@ -116,7 +116,7 @@ def test_resolve_collisions_removes_5mm_penetration_with_small_displacement(hand
     assert 4.5 <= report.max_penetration_before_mm <= 5.5 and report.penetrating_vertices_before > 0
     assert report.max_penetration_after_mm <= 1.0
     assert report.mean_displacement_mm <= 3.0
-    assert report.iterations == 60
+    assert 0 < report.iterations <= 60  # stops once free of penetration
     assert new_pose.shape == pose.shape and new_transl.shape == transl.shape
     # the report describes the returned parameters
     verts = hand(betas[None], new_pose[None], new_transl[None]).vertices[0]

@@ -8,7 +8,7 @@ from models.hopg.fields import BackgroundField, ObjectField
 from models.hopg.render import render
 from models.hopg.render.tile import static_backdrop
 from models.hopg.render.types import prepare_inputs
-from models.hopg.scene import camera_centres, render_rigid_frame
+from models.hopg.scene import camera_centres, render_frame
 from models.hopg.sh import fibonacci_sphere
 from models.host.testing import ring_cameras
 
@@ -43,8 +43,8 @@ def test_static_backdrop_reproduces_the_background_render() -> None:
 def test_backdrop_equals_joint_rendering_in_every_map_and_gradient() -> None:
     obj, bg_fast, K, w2c = scene(False)
     _, bg_joint, _, _ = scene(True)
-    fast = render_rigid_frame(obj, bg_fast, 0, w2c, K, SIZE, SIZE, backend="tile").output
-    joint = render_rigid_frame(obj, bg_joint, 0, w2c, K, SIZE, SIZE, backend="tile").output
+    fast = render_frame(obj, bg_fast, 0, w2c, K, SIZE, SIZE, backend="tile").output
+    joint = render_frame(obj, bg_joint, 0, w2c, K, SIZE, SIZE, backend="tile").output
     assert bg_fast.static and not bg_joint.static
     for name in EXACT:
         torch.testing.assert_close(getattr(fast, name), getattr(joint, name), atol=2e-5, rtol=1e-5, msg=name)
@@ -60,5 +60,5 @@ def test_backdrop_equals_joint_rendering_in_every_map_and_gradient() -> None:
     for a, b in zip(g_fast, g_joint):
         torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-4)
     # Backdrops are built once per camera and reused.
-    render_rigid_frame(obj, bg_fast, 0, w2c[:2], K[:2], SIZE, SIZE, backend="tile")
+    render_frame(obj, bg_fast, 0, w2c[:2], K[:2], SIZE, SIZE, backend="tile")
     assert len(bg_fast._backdrops) == 3

@@ -51,10 +51,16 @@ def test_pose_smoothness_is_zero_for_constant_velocity_and_positive_otherwise() 
     for f in range(5):
         poses[f, :3, :3] = torch.linalg.matrix_power(spin, f)
         poses[f, :3, 3] = torch.tensor([0.1, 0.0, 0.5], dtype=F64) + f * torch.tensor([0.003, 0.0, -0.002], dtype=F64)
-    assert pose_smoothness(poses).item() < 1e-20
+    points = torch.randn(50, 3, dtype=F64) * 0.03
+    assert pose_smoothness(poses, points).item() < 1e-20
     jolted = poses.clone()
-    jolted[2] = jolted[2] @ se3_exp(torch.tensor([[0.02, 0, 0, 0.001, 0, 0]], dtype=F64))[0]
-    assert pose_smoothness(jolted).item() > 1e-5
+    jolted[2] = jolted[2] @ se3_exp(torch.tensor([[0.0, 0, 0, 0.001, 0, 0]], dtype=F64))[0]
+    # A 1 mm jolt of the middle frame: residuals of 2 mm (frame 3 vs 1-2) and 1 mm (frame 4 vs 2-3)
+    # at every point, (4e-6 + 1e-6 + 1e-6) / 3 m^2 on average.
+    assert pose_smoothness(jolted, points).item() == pytest.approx(2e-6, rel=1e-6)
+    spun = poses.clone()
+    spun[2] = spun[2] @ se3_exp(torch.tensor([[0.02, 0, 0, 0, 0, 0]], dtype=F64))[0]
+    assert pose_smoothness(spun, points).item() > pose_smoothness(spun, points * 0.5).item() > 0  # lever arm
 
 
 def test_ssim_is_one_for_identical_images_and_dssim_grows_with_noise() -> None:

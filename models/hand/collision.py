@@ -200,97 +200,120 @@ class CollisionReport:
     seconds: float
 
 
-def _as_batch(x: Tensor, tail: tuple[int, ...]) -> Tensor:
-    return x.reshape((1,) + tail)
-
-
 def resolve_collisions(hand_model, betas: Tensor, pose: Tensor, transl: Tensor, reference_mesh,
                        iterations: int = 100, lr: float = 5e-3, prior_weight: float = 1e-2,
-                       displacement_weight: float = 1.0,
-                       self_collision: bool = False, translation_scale: float = 0.1
+                       displacement_weight: float = 1.0, self_collision: bool = False,
+                       translation_scale: float = 0.1, object_to_world: Tensor | np.ndarray | None = None
                        ) -> tuple[Tensor, Tensor, CollisionReport]:
-    """Push one hand out of a reference mesh by optimising pose deltas only (Adam).
+    """Push a hand out of a reference mesh by optimising pose deltas only (Adam), for one frame or B.
 
-    hand_model: a :class:`~models.hand.model.HandModel` (or anything called the
-    same way with ``.faces``, ``.part_labels``, ``.parents``); betas [10] or
-    [1, 10]; pose [16, 3], [1, 16, 3] or [1, 48]; transl [3] or [1, 3];
-    reference_mesh: closed object mesh (trimesh, (vertices, faces) or
-    :class:`ReferenceSurface`), or None for self-collision only.
+    hand_model: a :class:`~models.hand.model.HandModel` (or anything called the same way with
+    ``.faces``, ``.part_labels``, ``.parents``, e.g. the volumetric hand); betas [10] or [1, 10];
+    pose [16, 3] / [1, 48] (one frame) or [B, 16, 3]; transl [3] or [B, 3]; reference_mesh: closed
+    object mesh (trimesh, (vertices, faces) or :class:`ReferenceSurface`), or None for
+    self-collision only. ``object_to_world`` [B, 4, 4]: the reference is in the object's frame and
+    frame b's hand is tested against it moved by ``object_to_world[b]`` (one reference for a whole
+    sequence); None: the reference is in the hand's (world) frame.
 
-    Unknowns: deltas of the global rotation (3), the 15 local joint rotations
-    (45) and the translation (3, in units of ``translation_scale`` metres so one
-    learning rate suits radians and metres: 5e-3 moves ~0.5 mm per step at a
-    hand's length). Objective, minimised with Adam and a learning rate decayed
-    linearly to 10%::
+    Unknowns per frame: deltas of the global rotation (3), the 15 local joint rotations (45) and
+    the translation (3, in units of ``translation_scale`` metres so one learning rate suits
+    radians and metres: 5e-3 moves ~0.5 mm per step at a hand's length). Objective, summed over
+    frames (each frame is its own problem: Adam is elementwise), learning rate decayed linearly
+    to 10%::
 
         penetration loss (mm^2)
         + prior_weight * ||deltas||^2                       (small L2 prior)
         + displacement_weight * mean_v ||v - v_start||^2    (mm^2)
 
-    The displacement term is what keeps the fix local: Adam's steps are about
-    ``lr`` for every parameter whatever its gradient, so without it the global
-    rotation and translation (which move all vertices) travel as far as the
-    finger joint that actually needs to move. The iterate with the smallest
-    penetration (ties: the smallest prior) is returned, so the result is never
-    worse than the start. Returns (pose, transl, report) in the shapes given.
+    The displacement term is what keeps the fix local: Adam's steps are about ``lr`` for every
+    parameter whatever its gradient, so without it the global rotation and translation (which
+    move all vertices) travel as far as the finger joint that actually needs to move. Frames
+    without any penetration at the start are left untouched, and the loop stops once every frame
+    is free. Per frame, the iterate with the smallest penetration (ties: the smallest prior) is
+    returned, so the result is never worse than the start. Returns (pose, transl, report) in the
+    shapes given; the report aggregates over frames (max depths, mean displacement).
     """
     t0 = time.perf_counter()
     if reference_mesh is None and not self_collision:
         raise ValueError("resolve_collisions: nothing to resolve (no reference mesh and self_collision=False)")
     reference = None if reference_mesh is None else ReferenceSurface.of(reference_mesh, "object")
     dt = pose.dtype
-    b = _as_batch(betas.detach(), (-1,))
-    p0 = _as_batch(pose.detach(), (16, 3))
-    t_0 = _as_batch(transl.detach(), (3,))
+    p0 = pose.detach().reshape(-1, 16, 3)
+    B = p0.shape[0]
+    t_0 = transl.detach().reshape(B, 3)
+    b = betas.detach().reshape(1, -1).expand(B, -1)
+    if object_to_world is not None:
+        T = torch.as_tensor(np.asarray(object_to_world) if not isinstance(object_to_world, Tensor) else object_to_world)
+        T = T.to(dt).reshape(B, 4, 4)
     labels, parents = hand_model.part_labels, list(hand_model.parents)
     pairs = non_adjacent_part_pairs(parents)
     d_pose = torch.zeros_like(p0, requires_grad=True)
     d_tr = torch.zeros_like(t_0, requires_grad=True)
     opt = torch.optim.Adam([d_pose, d_tr], lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(iterations, 1))
-    start = None
 
-    def evaluate() -> tuple[Tensor, Tensor, float, int, float]:
-        verts = hand_model(b, p0 + d_pose, t_0 + d_tr * translation_scale).vertices[0]
+    def evaluate() -> tuple[Tensor, Tensor, np.ndarray, np.ndarray, np.ndarray]:
+        verts = hand_model(b, p0 + d_pose, t_0 + d_tr * translation_scale).vertices  # [B, V, 3]
         loss = verts.sum() * 0.0
-        depth, count, self_depth = 0.0, 0, 0.0
+        depth, count, self_depth = np.zeros(B), np.zeros(B, np.int64), np.zeros(B)
         if reference is not None:
-            l_obj, q = collision_loss(verts, reference)
-            loss = loss + l_obj
-            depth, count = q.max_depth, int(q.inside.sum())
+            local = verts if object_to_world is None else (verts - T[:, None, :3, 3]) @ T[:, :3, :3]
+            query = reference.query(local.reshape(-1, 3))
+            loss = loss + penetration_loss(local.reshape(-1, 3), query)
+            depth = query.depth.reshape(B, -1).max(1)
+            count = query.inside.reshape(B, -1).sum(1)
         if self_collision:
-            l_self, self_depth = self_collision_loss(verts, labels, pairs)
-            loss = loss + l_self
+            for f in range(B):
+                if check_self[f]:
+                    l_self, self_depth[f] = self_collision_loss(verts[f], labels, pairs)
+                    loss = loss + l_self
         return verts, loss * 1e6, depth, count, self_depth  # m^2 -> mm^2
 
-    best = None
-    for k in range(iterations + 1):
-        verts, pen, depth, count, self_depth = evaluate()
-        if start is None:
-            start = (verts.detach().clone(), depth, count, self_depth)
-        moved = ((verts - start[0]) * 1e3).pow(2).sum(-1).mean()  # mean squared displacement, mm^2
-        prior = prior_weight * ((d_pose ** 2).sum() + (d_tr ** 2).sum()) + displacement_weight * moved
-        score = (max(depth, self_depth), float(prior.detach()))
-        if best is None or score < best[0]:
-            best = (score, d_pose.detach().clone(), d_tr.detach().clone(), verts.detach().clone(), depth, count,
-                    self_depth)
-        if k == iterations:
+    check_self = np.ones(B, bool)
+    verts, pen, depth, count, self_depth = evaluate()
+    start = (verts.detach().clone(), depth.copy(), count.copy(), self_depth.copy())
+    check_self = self_depth > 0  # only frames that start self-penetrating are tested again
+    active = torch.as_tensor((depth > 0) | (self_depth > 0))
+    best_score = np.stack([np.maximum(depth, self_depth), np.zeros(B)], 1)
+    best_pose, best_tr = d_pose.detach().clone(), d_tr.detach().clone()
+    best_verts, best_depth, best_count, best_self = verts.detach().clone(), depth.copy(), count.copy(), self_depth.copy()
+    ran = 0
+    for k in range(iterations):
+        if not bool(active.any()) or not (np.maximum(best_depth, best_self) > 0).any():
             break
+        moved = ((verts - start[0]) * 1e3).pow(2).sum(-1).mean(-1)  # [B] mean squared displacement, mm^2
+        prior = prior_weight * ((d_pose ** 2).sum((1, 2)) + (d_tr ** 2).sum(1)) + displacement_weight * moved
         opt.zero_grad()
-        (pen + prior).backward()
+        (pen + prior.sum()).backward()
+        with torch.no_grad():  # frames without penetration keep their start
+            d_pose.grad[~active] = 0
+            d_tr.grad[~active] = 0
         opt.step()
         sched.step()
-    _, bp, bt, bv, depth, count, self_depth = best
-    disp = (bv - start[0]).norm(dim=-1)
+        ran = k + 1
+        with torch.no_grad():
+            d_pose[~active] = 0
+            d_tr[~active] = 0
+        verts, pen, depth, count, self_depth = evaluate()
+        moved = ((verts.detach() - start[0]) * 1e3).pow(2).sum(-1).mean(-1)
+        prior_now = (prior_weight * ((d_pose ** 2).sum((1, 2)) + (d_tr ** 2).sum(1)) + displacement_weight * moved).detach()
+        score = np.stack([np.maximum(depth, self_depth), prior_now.cpu().double().numpy()], 1)
+        better = (score[:, 0] < best_score[:, 0]) | ((score[:, 0] == best_score[:, 0]) & (score[:, 1] < best_score[:, 1]))
+        if better.any():
+            m = torch.as_tensor(better)
+            best_score[better] = score[better]
+            best_pose[m], best_tr[m], best_verts[m] = d_pose.detach()[m], d_tr.detach()[m], verts.detach()[m]
+            best_depth[better], best_count[better], best_self[better] = depth[better], count[better], self_depth[better]
+    disp = (best_verts - start[0]).norm(dim=-1)
     report = CollisionReport(
-        max_penetration_before_mm=start[1] * 1e3, max_penetration_after_mm=depth * 1e3,
-        penetrating_vertices_before=start[2], penetrating_vertices_after=count,
-        self_penetration_before_mm=start[3] * 1e3, self_penetration_after_mm=self_depth * 1e3,
+        max_penetration_before_mm=float(start[1].max()) * 1e3, max_penetration_after_mm=float(best_depth.max()) * 1e3,
+        penetrating_vertices_before=int(start[2].sum()), penetrating_vertices_after=int(best_count.sum()),
+        self_penetration_before_mm=float(start[3].max()) * 1e3, self_penetration_after_mm=float(best_self.max()) * 1e3,
         mean_displacement_mm=float(disp.mean()) * 1e3, max_displacement_mm=float(disp.max()) * 1e3,
-        iterations=iterations, seconds=time.perf_counter() - t0)
-    new_pose = (p0 + bp).to(dt).reshape(pose.shape)
-    new_tr = (t_0 + bt * translation_scale).to(transl.dtype).reshape(transl.shape)
-    return new_pose, new_tr, report
+        iterations=ran, seconds=time.perf_counter() - t0)
+    new_pose = (p0 + best_pose).to(dt)
+    new_tr = (t_0 + best_tr * translation_scale).to(transl.dtype)
+    return new_pose.reshape(pose.shape), new_tr.reshape(transl.shape), report
 
 
 __all__ = [

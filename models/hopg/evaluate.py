@@ -9,7 +9,7 @@ from torch import Tensor
 from .fields import BackgroundField, ObjectField
 from .losses import psnr
 from .render import Backend
-from .scene import render_reflectance, render_rigid_frame
+from .scene import render_reflectance, render_frame
 
 
 def pose_errors(estimated: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -34,7 +34,7 @@ def heldout_psnr(obj: ObjectField, background: BackgroundField | None, images: T
     H, W = images.shape[2:4]
     preds, targets = [], []
     for f in range(images.shape[0]):
-        preds.append(render_rigid_frame(obj, background, f, world_to_cam[views], K[views], W, H, backend).image)
+        preds.append(render_frame(obj, background, f, world_to_cam[views], K[views], W, H, backend).image)
         targets.append(images[f, views])
     return psnr(torch.stack(preds), torch.stack(targets))
 

@@ -1,30 +1,45 @@
-"""Fit the rigid HOPG fields (object + background) to a capture's frames.
+"""Fit the HOPG scene (object, optional hands, background) to a capture's frames.
 
-Inputs are plain arrays (no stores): images, cameras, given/tracked object poses and a
-canonical coloured point cloud with normals. Each step renders a temporal batch of frames
-(5 by default) in a random subset of the training views and minimises
-``L1 + 0.2 D-SSIM (+ 2 LPIPS) + 1 L_normal + 10 L_smooth`` with per-parameter Adam rates.
+Inputs are plain arrays (no stores): images, cameras, given/tracked object poses, a canonical
+coloured point cloud with normals and, optionally, a :class:`~models.hopg.hands.HandField` built
+from HOST's hand parameters. Each step renders a temporal batch of frames (5 by default) in a
+random subset of the training views and minimises (supplementary B.2)::
+
+    L1 + 0.2 D-SSIM (+ 2 LPIPS) + 1 L_normal + 10 (L_smooth,object + L_smooth,hands)
+       + 5000 L_arap + 20000 L_laplacian (+ w_collision L_collision, online)
+
+with per-parameter Adam rates. Every ``collision_every`` steps (and once at the end) an offline
+phase moves only the hand poses out of the object (``resolve_collisions``), as in the paper.
+
+:class:`SceneFit` holds the whole optimisation state, so a job can checkpoint it
+(:meth:`SceneFit.save`, tensors only, loaded with ``weights_only=True``) and resume bit for bit.
 """
 
 from __future__ import annotations
 
+import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+
+from models.hand.collision import CollisionReport, ReferenceSurface, collision_loss, resolve_collisions
 
 from .fields import BackgroundField, ObjectField
+from .hands import HandField, hand_learning_rates
 from .losses import LossWeights, dssim_loss, l1_loss, lpips_status, normal_depth_consistency, pose_smoothness
 from .optim import TemporalBatches, build_optimizer, sample_views
 from .render import Backend
-from .scene import camera_centres, render_rigid_frame
+from .scene import camera_centres, render_frame
 
 
 @dataclass
-class RigidFitConfig:
-    """Settings of :func:`fit_rigid_scene`."""
+class FitConfig:
+    """Settings of :class:`SceneFit` / :func:`fit_scene`."""
 
     steps: int = 300
     """Optimisation steps (one temporal batch each)."""
@@ -39,13 +54,13 @@ class RigidFitConfig:
     weights: LossWeights = field(default_factory=LossWeights)
     """Loss weights."""
     learning_rates: dict[str, float] = field(default_factory=dict)
-    """Overrides of ``optim.default_learning_rates``."""
+    """Overrides of ``optim.default_learning_rates`` and ``hands.hand_learning_rates``."""
     lr_final_factor: float = 0.1
     """Every learning rate decays exponentially to this fraction at the last step."""
     optimise_poses: bool = True
-    """Refine the per-frame poses (se(3) deltas)."""
+    """Refine the per-frame object poses (se(3) deltas)."""
     pose_warmup_steps: int = 0
-    """Steps at the start with the poses held (appearance settles before poses move)."""
+    """Steps at the start with object and hand poses held (appearance settles before poses move)."""
     normal_from_step: int = 0
     """First step with the normal-depth consistency term."""
     prune_every: int = 100
@@ -59,20 +74,30 @@ class RigidFitConfig:
     background_learn_scales: bool = False
     """Optimise the background splat sizes (then it is rendered with the object every step,
     ~10x slower at 128 px); fixed sizes make it a precomputed backdrop."""
+    collision_every: int = 0
+    """Offline collision phase every this many steps (paper: 15,000; 0: only after the last step)."""
+    collision_iterations: int = 100
+    """Adam iterations of one offline phase per hand and frame (paper: 1,000)."""
+    collision_self: bool = True
+    """Also resolve self-collision between non-adjacent finger segments in the offline phase."""
     lpips_weights: str | None = None
     """Local LPIPS weights file; LPIPS is off (and reported so) without it."""
     backend: Backend = "auto"
     """Renderer backend."""
     seed: int = 0
-    """Seed of the batch and view sampling."""
+    """Seed of the batch and view sampling and of the fields' initial weights."""
+
+    def to_attrs(self) -> dict:
+        return asdict(self)
 
 
 @dataclass
-class RigidFitResult:
-    """What :func:`fit_rigid_scene` returns."""
+class FitResult:
+    """What :func:`fit_scene` returns."""
 
     object_field: ObjectField
     background: BackgroundField | None
+    hands: HandField | None
     poses: np.ndarray
     """Refined object_to_world per frame. [F, 4, 4] float64"""
     losses: list[float]
@@ -83,90 +108,282 @@ class RigidFitResult:
     """Object splats removed by pruning."""
     lpips: str
     """Whether LPIPS was used, and why not if not."""
+    collisions: list[dict] = field(default_factory=list)
+    """One summary per offline collision phase."""
 
 
-def fit_rigid_scene(images: np.ndarray | Tensor, K: np.ndarray | Tensor, world_to_cam: np.ndarray | Tensor,
-                    initial_poses: np.ndarray | Tensor, points: np.ndarray | Tensor, normals: np.ndarray | Tensor,
-                    colours: np.ndarray | Tensor, train_views: list[int], config: RigidFitConfig | None = None,
-                    device: torch.device | str | None = None) -> RigidFitResult:
-    """Optimise object and background fields (and the object poses) on the training views.
+def _as_tensor(a, device, dtype=torch.float32) -> Tensor:
+    return torch.as_tensor(np.asarray(a) if not isinstance(a, Tensor) else a).to(device, dtype)
+
+
+class SceneFit:
+    """The optimisation state of one HOPG fit: fields, optimiser, samplers, step, history.
 
     Args:
-        images: Captured frames, uint8 display RGB. [F, V, H, W, 3]
+        images: Captured frames, uint8 display RGB (or floats in [0, 1]). [F, V, H, W, 3]
         K: Intrinsics (pinhole, no distortion). [V, 3, 3]
         world_to_cam: OpenCV extrinsics. [V, 4, 4]
         initial_poses: Given/tracked object_to_world. [F, 4, 4]
         points, normals: Canonical point cloud and its normals. [N, 3]
         colours: Linear point colours in [0, 1]. [N, 3]
         train_views: View indices used for fitting.
-        config: Settings (defaults: :class:`RigidFitConfig`).
+        config: Settings (defaults: :class:`FitConfig`).
+        hands: Hand field (initial hand parameters); None for an object-only scene.
+        hand_present: Which hands each frame shows, {side: [F] bool}; default: all, always.
+        object_mesh: Closed canonical object surface (vertices [M, 3], faces [T, 3]) for the
+            collision terms; None disables them.
         device: Where to optimise (default: the images' device, else CPU).
     """
-    cfg = config or RigidFitConfig()
-    device = torch.device(device) if device is not None else (images.device if isinstance(images, Tensor) else torch.device("cpu"))
-    f32 = lambda a: torch.as_tensor(np.asarray(a) if not isinstance(a, Tensor) else a).to(device, torch.float32)  # noqa: E731
-    target = torch.as_tensor(images).to(device)
-    target = target.float() / 255.0 if target.dtype == torch.uint8 else target.float()
-    F_, V, H, W = target.shape[:4]
-    w2c, Ks = f32(world_to_cam), f32(K)
-    with torch.random.fork_rng(devices=[]):  # initial weights (specular MLP) from the seed alone
-        torch.manual_seed(cfg.seed)
-        obj = ObjectField(f32(points), f32(normals), f32(colours).clamp(0.02, 0.98),
-                          torch.as_tensor(np.asarray(initial_poses) if not isinstance(initial_poses, Tensor)
-                                          else initial_poses, dtype=torch.float64).to(device),
-                          appearance=cfg.appearance, sh_degree=cfg.sh_degree)
-    background = None
-    if cfg.background_splats > 0:
-        centre = camera_centres(w2c).mean(0)
-        background = BackgroundField(centre, cfg.background_radius, cfg.background_splats,
-                                     learn_scales=cfg.background_learn_scales)
-    lpips_loss, lpips_report = lpips_status(cfg.lpips_weights)
-    frozen = () if cfg.optimise_poses else ("pose_rotation", "pose_translation")
 
-    def make_optimizer() -> torch.optim.Adam:
-        modules = {"object": obj, **({"background": background} if background is not None else {})}
-        return build_optimizer(modules, cfg.learning_rates, frozen)
+    def __init__(self, images: np.ndarray | Tensor, K, world_to_cam, initial_poses, points, normals, colours,
+                 train_views: list[int], config: FitConfig | None = None, hands: HandField | None = None,
+                 hand_present: dict[str, np.ndarray] | None = None,
+                 object_mesh: tuple[np.ndarray, np.ndarray] | None = None,
+                 device: torch.device | str | None = None) -> None:
+        cfg = self.config = config or FitConfig()
+        self.device = torch.device(device) if device is not None else (
+            images.device if isinstance(images, Tensor) else torch.device("cpu"))
+        target = torch.as_tensor(images).to(self.device)
+        self.target = target.float() / 255.0 if target.dtype == torch.uint8 else target.float()
+        self.n_frames, _, self.height, self.width = self.target.shape[:4]
+        self.w2c, self.K = _as_tensor(world_to_cam, self.device), _as_tensor(K, self.device)
+        self.train_views = list(train_views)
+        with torch.random.fork_rng(devices=[]):  # initial weights (specular MLP) from the seed alone
+            torch.manual_seed(cfg.seed)
+            self.obj = ObjectField(_as_tensor(points, self.device), _as_tensor(normals, self.device),
+                                   _as_tensor(colours, self.device).clamp(0.02, 0.98),
+                                   _as_tensor(initial_poses, self.device, torch.float64),
+                                   appearance=cfg.appearance, sh_degree=cfg.sh_degree)
+        self.hands = hands
+        if hands is not None and hands.num_frames != self.n_frames:
+            raise ValueError(f"hand field covers {hands.num_frames} frames, the images {self.n_frames}")
+        sides = hands.sides if hands is not None else ()
+        self.hand_present = {s: np.ones(self.n_frames, bool) if hand_present is None or s not in hand_present
+                             else np.asarray(hand_present[s], bool) for s in sides}
+        self.reference = None if object_mesh is None or hands is None else ReferenceSurface(*object_mesh, label="object")
+        self.background = None
+        if cfg.background_splats > 0:
+            self.background = BackgroundField(camera_centres(self.w2c).mean(0), cfg.background_radius,
+                                              cfg.background_splats, learn_scales=cfg.background_learn_scales)
+        self.lpips_loss, self.lpips_report = lpips_status(cfg.lpips_weights)
+        self.opt = self._make_optimizer()
+        self.base_lrs = {g["name"]: g["lr"] for g in self.opt.param_groups}
+        self.batches = TemporalBatches(self.n_frames, cfg.batch_frames, cfg.seed)
+        self.view_gen = torch.Generator().manual_seed(cfg.seed + 1)
+        self.step_index = 0
+        self.losses: list[float] = []
+        self.step_seconds: list[float] = []
+        self.pruned = 0
+        self.collisions: list[dict] = []
 
-    opt = make_optimizer()
-    base_lrs = {g["name"]: g["lr"] for g in opt.param_groups}
-    batches = TemporalBatches(F_, cfg.batch_frames, cfg.seed)
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
-    losses, times, pruned = [], [], 0
-    for step in range(cfg.steps):
+    # ---- setup -----------------------------------------------------------------------------
+    def modules(self) -> dict[str, nn.Module]:
+        mods: dict[str, nn.Module] = {"object": self.obj}
+        if self.background is not None:
+            mods["background"] = self.background
+        if self.hands is not None:
+            mods["hands"] = self.hands
+        return mods
+
+    def _make_optimizer(self) -> torch.optim.Adam:
+        frozen = () if self.config.optimise_poses else ("pose_rotation", "pose_translation")
+        return build_optimizer(self.modules(), {**hand_learning_rates(), **self.config.learning_rates}, frozen)
+
+    def sides_in(self, frame: int) -> tuple[str, ...]:
+        """The hands present in ``frame``."""
+        return tuple(s for s, present in self.hand_present.items() if present[frame])
+
+    # ---- one step --------------------------------------------------------------------------
+    def step(self) -> float:
+        """One optimisation step on the next temporal batch; returns its total loss."""
+        cfg, w = self.config, self.config.weights
         t0 = time.perf_counter()
-        decay = cfg.lr_final_factor ** (step / max(cfg.steps - 1, 1))
-        for g in opt.param_groups:
-            g["lr"] = base_lrs[g["name"]] * decay
-        opt.zero_grad(set_to_none=True)
-        frames = batches.sample()
+        decay = cfg.lr_final_factor ** (self.step_index / max(cfg.steps - 1, 1))
+        for g in self.opt.param_groups:
+            g["lr"] = self.base_lrs[g["name"]] * decay
+        self.opt.zero_grad(set_to_none=True)
+        frames = self.batches.sample()
         total = 0.0
-        for f in frames:
-            views = sample_views(train_views, cfg.views_per_frame, gen)
-            rendered = render_rigid_frame(obj, background, f, w2c[views], Ks[views], W, H, cfg.backend)
-            loss = photometric_loss(rendered.image, target[f, views], cfg.weights, lpips_loss)
-            if cfg.weights.normal > 0 and step >= cfg.normal_from_step:
+        posed, leaves = None, {}
+        if self.hands is not None:
+            # The batch's hand meshes are computed once. Each frame's render back-propagates only to
+            # a detached copy of its vertices; the sum of those gradients goes through the hand
+            # model (MLP, LBS) in one backward pass with the batch terms, not once per frame.
+            posed = self.hands.posed(frames)
+            leaves = {s: out.vertices.detach().requires_grad_(True) for s, out in posed.items()}
+        for i, f in enumerate(frames):
+            views = sample_views(self.train_views, cfg.views_per_frame, self.view_gen)
+            frame_posed = None if posed is None else {s: replace(out, vertices=leaves[s][i:i + 1])
+                                                      for s, out in posed.items()}
+            rendered = render_frame(self.obj, self.background, f, self.w2c[views], self.K[views], self.width,
+                                    self.height, cfg.backend, hands=self.hands, hand_sides=self.sides_in(f),
+                                    posed=frame_posed)
+            loss = photometric_loss(rendered.image, self.target[f, views], w, self.lpips_loss)
+            if w.normal > 0 and self.step_index >= cfg.normal_from_step:
                 out = rendered.output
-                loss = loss + cfg.weights.normal * normal_depth_consistency(out.normals, out.pgsr_depth, out.alpha, Ks[views])
+                loss = loss + w.normal * normal_depth_consistency(out.normals, out.pgsr_depth, out.alpha, self.K[views])
             (loss / len(frames)).backward()
             total += float(loss.detach()) / len(frames)
-        if cfg.weights.smooth > 0 and cfg.optimise_poses and len(frames) >= 3:
-            smooth = cfg.weights.smooth * pose_smoothness(obj.poses(torch.tensor(frames, device=device)))
+        if posed is not None:
+            reg = self.hands.regularisers(posed=posed)
+            batch_loss = w.arap * reg["arap"] + w.laplacian * reg["laplacian"]
+            if w.smooth > 0 and len(frames) >= 3:
+                batch_loss = batch_loss + w.smooth * self.hands.temporal_smoothness(posed=posed)
+            if w.collision > 0 and self.reference is not None:
+                batch_loss = batch_loss + w.collision * self._online_collision(frames, posed)
+            sides = [s for s in posed if leaves[s].grad is not None]
+            torch.autograd.backward([batch_loss] + [posed[s].vertices for s in sides],
+                                    [torch.ones_like(batch_loss)] + [leaves[s].grad for s in sides])
+            total += float(batch_loss.detach())
+        if w.smooth > 0 and cfg.optimise_poses and len(frames) >= 3:
+            smooth = w.smooth * pose_smoothness(self.obj.poses(torch.tensor(frames, device=self.device)),
+                                                self.obj.means.detach())
             smooth.backward()
             total += float(smooth.detach())
-        if step < cfg.pose_warmup_steps:
-            for p in (obj.pose_rotation, obj.pose_translation):
+        if self.step_index < cfg.pose_warmup_steps:
+            held = [self.obj.pose_rotation, self.obj.pose_translation]
+            if self.hands is not None:
+                held += [p for n, p in self.hands.named_parameters() if n.endswith(("hand_pose", "hand_transl"))]
+            for p in held:
                 p.grad = None  # Adam skips parameters without gradients
-        opt.step()
-        if cfg.prune_every and (step + 1) % cfg.prune_every == 0 and step + 1 < cfg.steps:
-            removed = obj.prune(cfg.prune_opacity)
+        self.opt.step()
+        self.step_index += 1
+        if cfg.prune_every and self.step_index % cfg.prune_every == 0 and self.step_index < cfg.steps:
+            removed = self.obj.prune(cfg.prune_opacity)
             if removed:
-                pruned += removed
-                opt = make_optimizer()
-        losses.append(total)
-        times.append(time.perf_counter() - t0)
-    with torch.no_grad():
-        poses = obj.poses().double().cpu().numpy()
-    return RigidFitResult(obj, background, poses, losses, times, pruned, lpips_report)
+                self.pruned += removed
+                self.opt = self._make_optimizer()
+        if (cfg.collision_every and self.step_index % cfg.collision_every == 0 and self.step_index < cfg.steps):
+            self.resolve_collisions()
+        self.losses.append(total)
+        self.step_seconds.append(time.perf_counter() - t0)
+        return total
+
+    def _online_collision(self, frames: list[int], posed) -> Tensor:
+        """Collision loss of the batch's hand vertices against the (detached) posed object, m^2."""
+        terms = []
+        poses = self.obj.poses(torch.tensor(frames, device=self.device)).detach()
+        for i, f in enumerate(frames):
+            R, t = poses[i, :3, :3], poses[i, :3, 3]
+            for side in self.sides_in(f):
+                canonical = (posed[side].vertices[i] - t) @ R  # world -> object frame
+                loss, _ = collision_loss(canonical, self.reference)
+                terms.append(loss)
+        return torch.stack(terms).sum() if terms else torch.zeros((), device=self.device)
+
+    def run(self, steps: int | None = None, on_step: Callable[["SceneFit"], None] | None = None) -> None:
+        """Step until ``steps`` (default: the config's) have been taken, calling ``on_step`` after each."""
+        end = self.config.steps if steps is None else min(steps, self.config.steps)
+        while self.step_index < end:
+            self.step()
+            if on_step is not None:
+                on_step(self)
+
+    # ---- offline collision phase -----------------------------------------------------------
+    def resolve_collisions(self) -> dict:
+        """The offline phase: per frame and hand, Adam on that hand's pose deltas only, out of the
+        object (and out of itself); the fields' hand deltas are updated in place."""
+        if self.hands is None or (self.reference is None and not self.config.collision_self):
+            return {}
+        t0 = time.perf_counter()
+        reports: list[CollisionReport] = []
+        poses = self.obj.poses().detach().to(torch.float64)
+        for side in self.hands.sides:
+            h = self.hands.hands[side]
+            frames = torch.as_tensor(np.nonzero(self.hand_present[side])[0], device=self.device)
+            if len(frames) == 0:
+                continue
+            with torch.no_grad():
+                pose0, transl0 = h.pose(frames).detach(), h.transl(frames).detach()
+            pose, transl, report = resolve_collisions(
+                h.volumetric, h.volumetric.betas, pose0, transl0, self.reference,
+                iterations=self.config.collision_iterations, self_collision=self.config.collision_self,
+                object_to_world=poses[frames].to(pose0.dtype))
+            with torch.no_grad():
+                h.hand_pose[frames] += (pose - pose0).to(h.hand_pose.dtype)
+                h.hand_transl[frames] += (transl - transl0).to(h.hand_transl.dtype)
+            reports.append(report)
+        summary = {"step": self.step_index, "seconds": time.perf_counter() - t0,
+                   "iterations": max((r.iterations for r in reports), default=0),
+                   "max_penetration_before_mm": max((r.max_penetration_before_mm for r in reports), default=0.0),
+                   "max_penetration_after_mm": max((r.max_penetration_after_mm for r in reports), default=0.0),
+                   "self_penetration_after_mm": max((r.self_penetration_after_mm for r in reports), default=0.0),
+                   "mean_displacement_mm": float(np.mean([r.mean_displacement_mm for r in reports])) if reports else 0.0}
+        self.collisions.append(summary)
+        return summary
+
+    # ---- checkpoints -----------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly: fields, optimiser, samplers, history (tensors)."""
+        return {"modules": {k: m.state_dict() for k, m in self.modules().items()},
+                "optimizer": self.opt.state_dict(), "base_lrs": dict(self.base_lrs),
+                "batches_rng": self.batches._gen.get_state(), "view_rng": self.view_gen.get_state(),
+                "step": self.step_index, "losses": torch.tensor(self.losses, dtype=torch.float64),
+                "step_seconds": torch.tensor(self.step_seconds, dtype=torch.float64), "pruned": self.pruned,
+                "collisions": [{k: float(v) for k, v in c.items()} for c in self.collisions]}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, module in self.modules().items():
+            _match_shapes(module, state["modules"][name])
+            module.load_state_dict(state["modules"][name])
+        self.opt = self._make_optimizer()
+        self.opt.load_state_dict(state["optimizer"])
+        self.base_lrs = dict(state["base_lrs"])
+        self.batches._gen.set_state(state["batches_rng"])
+        self.view_gen.set_state(state["view_rng"])
+        self.step_index = int(state["step"])
+        self.losses = state["losses"].tolist()
+        self.step_seconds = state["step_seconds"].tolist()
+        self.pruned = int(state["pruned"])
+        self.collisions = [dict(c) for c in state["collisions"]]
+
+    def save(self, path: str | Path) -> Path:
+        """Write a checkpoint atomically (temporary file, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".tmp-{path.name}")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+        return path
+
+    def load(self, path: str | Path) -> None:
+        """Resume from :meth:`save`'s file (tensors and plain containers only: ``weights_only``)."""
+        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=True))
+
+    # ---- results ---------------------------------------------------------------------------
+    def result(self) -> FitResult:
+        with torch.no_grad():
+            poses = self.obj.poses().double().cpu().numpy()
+        return FitResult(self.obj, self.background, self.hands, poses, self.losses, self.step_seconds, self.pruned,
+                         self.lpips_report, self.collisions)
+
+
+def _match_shapes(module: nn.Module, state: dict[str, Tensor]) -> None:
+    """Resize parameters/buffers whose saved shape differs (pruned splats) before loading."""
+    for name, value in state.items():
+        owner_name, _, leaf = name.rpartition(".")
+        owner = module.get_submodule(owner_name) if owner_name else module
+        current = getattr(owner, leaf, None)
+        if isinstance(current, Tensor) and current.shape != value.shape:
+            if isinstance(current, nn.Parameter):
+                setattr(owner, leaf, nn.Parameter(torch.empty_like(value, device=current.device)))
+            else:
+                owner.register_buffer(leaf, torch.empty_like(value, device=current.device))
+
+
+def fit_scene(images: np.ndarray | Tensor, K, world_to_cam, initial_poses, points, normals, colours,
+              train_views: list[int], config: FitConfig | None = None, hands: HandField | None = None,
+              hand_present: dict[str, np.ndarray] | None = None,
+              object_mesh: tuple[np.ndarray, np.ndarray] | None = None,
+              device: torch.device | str | None = None) -> FitResult:
+    """Run a whole fit (see :class:`SceneFit` for the arguments); with hands, the last offline
+    collision phase runs after the last step."""
+    fit = SceneFit(images, K, world_to_cam, initial_poses, points, normals, colours, train_views, config, hands,
+                   hand_present, object_mesh, device)
+    fit.run()
+    if hands is not None:
+        fit.resolve_collisions()
+    return fit.result()
 
 
 def photometric_loss(pred: Tensor, target: Tensor, weights: LossWeights, lpips_loss=None) -> Tensor:
@@ -175,3 +392,6 @@ def photometric_loss(pred: Tensor, target: Tensor, weights: LossWeights, lpips_l
     if lpips_loss is not None and weights.lpips > 0:
         loss = loss + weights.lpips * lpips_loss(pred, target)
     return loss
+
+
+__all__ = ["FitConfig", "FitResult", "SceneFit", "fit_scene", "photometric_loss"]

@@ -1,7 +1,8 @@
 """HOPG losses: photometric (L1, D-SSIM, optional LPIPS), normal-depth consistency, pose smoothness.
 
 Images are [V, H, W, 3] in [0, 1]. Default weights (supplementary B.2): L1 1.0, D-SSIM 0.2,
-LPIPS 2.0 (only when its local weights exist), normal consistency 1.0, smoothness 10.0.
+LPIPS 2.0 (only when its local weights exist), normal consistency 1.0, smoothness 10.0,
+Tet-ARAP 5000, Laplacian 20000 (the hand terms).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from models.hand.arap import ARAP_WEIGHT, LAPLACIAN_WEIGHT
+
 
 @dataclass
 class LossWeights:
@@ -23,6 +26,12 @@ class LossWeights:
     lpips: float = 2.0
     normal: float = 1.0
     smooth: float = 10.0
+    """Temporal smoothness of the object's and the hands' motion (both in metres^2)."""
+    arap: float = ARAP_WEIGHT
+    laplacian: float = LAPLACIAN_WEIGHT
+    collision: float = 0.0
+    """Online hand-object collision term (m^2 summed over penetrating vertices); the paper resolves
+    collisions only in the offline phases, so it is off by default."""
 
 
 def l1_loss(pred: Tensor, target: Tensor) -> Tensor:
@@ -161,22 +170,28 @@ def normal_depth_consistency(normals: Tensor, pgsr_depth: Tensor, alpha: Tensor,
     return (w * err).sum() / w.sum().clamp_min(1.0)
 
 
-def pose_smoothness(poses: Tensor) -> Tensor:
-    """Temporal smoothness of consecutive rigid poses: penalise acceleration.
+def pose_smoothness(poses: Tensor, points: Tensor) -> Tensor:
+    """Temporal smoothness of a rigid motion, in metres: the mean squared distance, over the
+    object's canonical points, between where frame f+1 puts a point and where constant velocity
+    from frames f-1, f would put it (rotation ``R_f R_{f-1}^T R_f``, translation ``2 t_f - t_{f-1}``).
 
-    Rotation: ``||R_{f+1} - R_f R_{f-1}^T R_f||_F^2`` (~ 2 theta^2 of the change in angular
-    velocity); translation: ``||t_{f+1} - 2 t_f + t_{f-1}||^2``. Zero under constant motion.
+    Zero under constant velocity. Measured on the object's own points (not on the pose matrices)
+    so the weight has physical units: a pose-matrix form, whose rotation term is unitless, let a
+    fast-turning object's true angular deceleration (~1 deg per frame^2 in the synthetic tests)
+    outweigh the photometric loss and pulled optimised poses ~1.7 deg away from ground truth.
 
     Args:
         poses: Consecutive object_to_world poses. [B, 4, 4] (B < 3 gives 0)
+        points: Canonical object points (e.g. the Gaussian centres, detached). [N, 3]
     """
     if poses.shape[0] < 3:
         return poses.new_zeros(())
     R, t = poses[:, :3, :3], poses[:, :3, 3]
-    predicted = R[1:-1] @ R[:-2].transpose(-1, -2) @ R[1:-1]
-    rot = ((R[2:] - predicted) ** 2).sum((-1, -2))
-    trans = ((t[2:] - 2 * t[1:-1] + t[:-2]) ** 2).sum(-1)
-    return (rot + trans).mean()
+    R_pred = R[1:-1] @ R[:-2].transpose(-1, -2) @ R[1:-1]
+    t_pred = 2 * t[1:-1] - t[:-2]
+    p = points.to(poses.dtype)
+    residual = p @ (R[2:] - R_pred).transpose(-1, -2) + (t[2:] - t_pred)[:, None]
+    return (residual ** 2).sum(-1).mean()
 
 
 def psnr(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> float:

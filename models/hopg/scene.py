@@ -1,4 +1,4 @@
-"""Rendering a rigid scene (object field + background field) for one frame."""
+"""Rendering one frame of the HOPG scene: object field, optional hand field, background."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from torch import Tensor
 
 from .fields import BackgroundField, ObjectField, Splats
+from .hands import HandField
 from .render import Backend, RenderOutput, render, resolve_backend
 
 #: Display transfer: the captures store sRGB-like gamma-encoded colour (linear^(1/2.2)).
@@ -32,19 +33,25 @@ class FrameRender:
     image: Tensor
 
 
-def render_rigid_frame(obj: ObjectField, background: BackgroundField | None, frame: int, world_to_cam: Tensor,
-                       K: Tensor, width: int, height: int, backend: Backend = "auto") -> FrameRender:
-    """Render frame ``frame`` of the object (posed) and the static background in V views.
+def render_frame(obj: ObjectField, background: BackgroundField | None, frame: int, world_to_cam: Tensor,
+                 K: Tensor, width: int, height: int, backend: Backend = "auto", hands: HandField | None = None,
+                 hand_sides: tuple[str, ...] | None = None, posed=None) -> FrameRender:
+    """Render frame ``frame`` of the object (posed), the hands (if given) and the static background in V views.
 
-    A background with fixed geometry is composited as a precomputed backdrop under the object
-    (the joint render's maps exactly, since it lies behind the object; the median depth and
+    A background with fixed geometry is composited as a precomputed backdrop under the scene
+    (the joint render's maps exactly, since it lies behind everything; the median depth and
     distortion to a close approximation, see ``composite.under``); with learnable sizes, or on
-    gsplat, it is rendered together with the object.
+    gsplat, it is rendered together with the rest.
 
     Args:
         world_to_cam: [V, 4, 4]; K: [V, 3, 3] (same dtype/device as the fields).
+        hand_sides: The hands present in this frame (default: all of the field's).
+        posed: ``hands.posed([frame])`` when the caller has it already.
     """
-    parts = [obj.splats(frame, camera_centres(world_to_cam))]
+    centres = camera_centres(world_to_cam)
+    parts = [obj.splats(frame, centres)]
+    if hands is not None and (hand_sides is None or hand_sides):
+        parts.append(hands.splats(frame, centres, posed, sides=hand_sides))
     device = world_to_cam.device
     backdrop = None
     if background is not None:
@@ -59,9 +66,12 @@ def render_rigid_frame(obj: ObjectField, background: BackgroundField | None, fra
 
 
 def render_reflectance(obj: ObjectField, frame: int, world_to_cam: Tensor, K: Tensor, width: int, height: int,
-                       backend: Backend = "auto") -> RenderOutput:
-    """Render the object's view-independent reflectance (linear albedo) on black, V views."""
+                       backend: Backend = "auto", hands: HandField | None = None,
+                       hand_sides: tuple[str, ...] | None = None) -> RenderOutput:
+    """Render the view-independent reflectance (linear albedo) of the object (and hands) on black, V views."""
     s = obj.reflectance_splats(frame, len(world_to_cam))
+    if hands is not None and (hand_sides is None or hand_sides):
+        s = Splats.cat([s, hands.reflectance_splats(frame, len(world_to_cam), sides=hand_sides)])
     return render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, world_to_cam, K,
                   width, height, backend=backend)
 

@@ -1,0 +1,471 @@
+"""The HOPG stage: one per-sequence job that fits object, hands and background as 2D Gaussians.
+
+``run_hopg`` reads the capture's frames and, either the tracking stage's ``track/`` and HOST's
+``host/`` of the latest run that has them (production), or ground truth perturbed by a
+:class:`~tasks.hopg_inputs.GtNoise` (synthetic captures, for the acceptance figures). It fits the
+scene (:class:`models.hopg.fit.SceneFit`) with a profile's schedule, checkpointing every
+``checkpoint_every`` steps so a killed job resumes where it stopped, and commits:
+
+* ``hopg/``: refined object poses, hand parameters and posed hand vertices per frame, the
+  Gaussian fields (object canonical, hands anchored, background) and the light, held-out-view
+  renders, metrics, collision-phase summaries;
+* ``export/``: the object mesh by TSDF fusion of HOPG's rendered object depth (the tracking
+  stage's TSDF code), hand meshes per frame, and the files (object mesh PLY, object Gaussians PLY).
+
+Deterministic for a seed (fields, batches, views); CPU by default, CUDA when asked.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import trimesh
+
+from models.hand import hand_model
+from models.hand.collision import ReferenceSurface
+from models.hopg.fields import OBJECT_LABEL
+from models.hopg.fit import FitConfig, SceneFit
+from models.hopg.hands import SIDES, HandField
+from models.hopg.losses import LossWeights, psnr, ssim
+from models.hopg.ply import save_object_field
+from models.hopg.scene import render_frame, render_reflectance
+from models.host.data import evenly_spaced_views
+from storage.asset_store import AssetRun, AssetStore
+from storage.capture_store import Capture, CaptureError, CaptureStore
+from tasks.gt_predictions import surface_accuracy_m
+from tasks.hopg_inputs import GtNoise, HopgInputError, HopgInputs, inputs_from_gt_noise, inputs_from_run
+from tasks.track import files_dir
+from tasks.tracking_types import (EXPORT_STAGE, HOST_STAGE, TRACK_STAGE, ArrayObservations, DepthCameras,
+                                  ObjectMesh)
+from tasks.tsdf import TsdfConfig, integrate_tsdf, write_ply
+
+log = logging.getLogger(__name__)
+
+HOPG_STAGE = "hopg"
+CHECKPOINT = "hopg-checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class HopgProfile:
+    """A schedule of the job. ``cpu`` finishes a 21-view x 30-frame 128 px capture in minutes on
+    this machine; ``paper`` is the paper's 30k steps for a GPU."""
+
+    name: str
+    steps: int
+    views_per_frame: int
+    max_size: int | None = 128
+    """Frames larger than this are downscaled (None: native resolution)."""
+    held_out_views: int = 4
+    """Evenly spaced views never fitted, for the held-out figures."""
+    lr_final_factor: float = 0.01
+    pose_warmup_steps: int = 20
+    prune_every: int = 100
+    background_splats: int = 1000
+    collision_every: int = 0
+    collision_iterations: int = 60
+    collision_self: bool = False
+    """Self-collision in the offline phase (convex hulls of 16 segments per frame and iteration:
+    ~10x the cost of hand-object alone on this CPU, so only the paper profile has it)."""
+    checkpoint_every: int = 25
+    hand_per_face: int = 1
+    hand_face_stride: int = 2
+    """Every n-th face anchor of the hands (about one splat per pixel at 128 px with 2)."""
+    hand_vertex_anchors: bool = False
+    tsdf_voxel_m: float = 0.002
+    tsdf_frame_stride: int = 3
+    backend: str = "auto"
+
+    def fit_config(self, seed: int, weights: LossWeights | None = None, appearance: str = "decomposed") -> FitConfig:
+        return FitConfig(steps=self.steps, views_per_frame=self.views_per_frame, appearance=appearance,
+                         weights=weights or LossWeights(), lr_final_factor=self.lr_final_factor,
+                         pose_warmup_steps=self.pose_warmup_steps, prune_every=self.prune_every,
+                         background_splats=self.background_splats, collision_every=self.collision_every,
+                         collision_iterations=self.collision_iterations, collision_self=self.collision_self,
+                         backend=self.backend, seed=seed)
+
+
+PROFILES = {
+    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3),
+    "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
+                         pose_warmup_steps=1000, prune_every=1000, background_splats=4000, collision_every=15000,
+                         collision_iterations=1000, collision_self=True, checkpoint_every=1000, hand_vertex_anchors=True, hand_face_stride=1,
+                         tsdf_voxel_m=0.001, tsdf_frame_stride=1),
+}
+
+
+def profile_named(name: str) -> HopgProfile:
+    if name not in PROFILES:
+        raise ValueError(f"unknown HOPG profile {name!r}; choose one of {sorted(PROFILES)}")
+    return PROFILES[name]
+
+
+# ---- inputs and runs ------------------------------------------------------------------------------
+def _latest_run_with(assets: AssetStore, capture_id: str, stage: str) -> AssetRun | None:
+    for cid, run_id in reversed(assets.list_runs(capture_id)):
+        run = assets.open_run(cid, run_id)
+        if run.has_stage(stage):
+            return run
+    return None
+
+
+def _resumable_run(assets: AssetStore, capture_id: str, config_hash: str) -> AssetRun | None:
+    """The newest run of this job's config that has a checkpoint and no committed hopg/."""
+    for cid, run_id in reversed(assets.list_runs(capture_id)):
+        run = assets.open_run(cid, run_id)
+        if run.attrs.get("hopg_config_hash") == config_hash and not run.has_stage(HOPG_STAGE) \
+                and (files_dir(run) / CHECKPOINT).is_file():
+            return run
+    return None
+
+
+def job_hash(capture: Capture, profile: HopgProfile, seed: int, source: str, extra: dict) -> str:
+    blob = json.dumps([asdict(profile), seed, capture.content_hash, source, extra], sort_keys=True, default=str)
+    return "blake2b:" + hashlib.blake2b(blob.encode(), digest_size=16).hexdigest()
+
+
+# ---- the job --------------------------------------------------------------------------------------
+def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore | None = None, *,
+             profile: str | HopgProfile = "cpu", from_gt_noise: GtNoise | None = None, seed: int = 0,
+             steps: int | None = None, weights: LossWeights | None = None, appearance: str = "decomposed",
+             collisions: bool = True, device: str = "cpu", cache_dir: Path | None = None,
+             progress: bool = False, stop_after: int | None = None) -> dict[str, Any]:
+    """Run (or resume) the HOPG job of one capture; returns a summary with the metrics.
+
+    steps / weights / appearance / collisions override the profile (ablations). ``stop_after``
+    ends the process's work after that many steps with the checkpoint written (a test of resuming).
+    """
+    prof = profile_named(profile) if isinstance(profile, str) else profile
+    if steps is not None:
+        prof = replace(prof, steps=steps)
+    if isinstance(capture, str):
+        if captures is None:
+            raise HopgInputError(f"capture {capture!r}: pass the CaptureStore to open it by id")
+        try:
+            capture = captures.open(capture)
+        except CaptureError as exc:
+            raise HopgInputError(f"hopg: capture {capture!r}: {exc}") from exc
+    cid = capture.capture_id
+    views = list(range(capture.n_views))
+    held_out = evenly_spaced_views(capture.n_views, prof.held_out_views) if capture.n_views > prof.held_out_views else []
+    train = [v for v in views if v not in held_out]
+    target_run = None
+    if from_gt_noise is not None:
+        inputs = inputs_from_gt_noise(capture, from_gt_noise, prof.max_size, train)
+    else:
+        target_run = _latest_run_with(assets, cid, TRACK_STAGE)
+        if target_run is None:
+            raise HopgInputError(f"capture {cid!r}: no asset run under {assets.root / cid} has tracking outputs "
+                                 "(track/); run `hostpg track` first, or use --from-gt-noise on a synthetic capture")
+        host_run = target_run if target_run.has_stage(HOST_STAGE) else _latest_run_with(assets, cid, HOST_STAGE)
+        where = f"capture {cid!r} run {target_run.run_id!r}"
+        inputs = inputs_from_run(capture, target_run.read_stage(TRACK_STAGE),
+                                 host_run.read_stage(HOST_STAGE) if host_run else None, where, prof.max_size)
+    options = {"weights": asdict(weights or LossWeights()), "appearance": appearance, "collisions": collisions,
+               "source_attrs": inputs.source_attrs, "track_run": target_run.run_id if target_run else None}
+    config_hash = job_hash(capture, prof, seed, inputs.source, options)
+    run = _resumable_run(assets, cid, config_hash)
+    if run is None:
+        run = target_run or assets.create_run(cid, config_hash=config_hash, extra_attrs={"hopg_source": inputs.source,
+                                                                                        **inputs.source_attrs})
+        run.group.attrs["hopg_config_hash"] = config_hash
+    run.set_stage_state(HOPG_STAGE, "running")
+    try:
+        return _fit_and_commit(capture, run, inputs, prof, seed, weights, appearance, collisions, train, held_out,
+                               config_hash, device, cache_dir or assets.root.parent / "cache" / "tetproxy",
+                               progress, stop_after)
+    except Exception as exc:
+        run.set_stage_state(HOPG_STAGE, "failed", reason=f"{type(exc).__name__}: {exc}")
+        raise
+
+
+def build_fit(inputs: HopgInputs, prof: HopgProfile, seed: int, weights: LossWeights | None, appearance: str,
+              collisions: bool, train: list[int], device: str = "cpu", cache_dir: Path | None = None) -> SceneFit:
+    """The SceneFit of a job's inputs (hands anchored on the tet proxies of their shapes)."""
+    cfg = prof.fit_config(seed, weights, appearance)
+    if not collisions:
+        cfg = replace(cfg, collision_every=0, collision_self=False, weights=replace(cfg.weights, collision=0.0))
+    hands = None
+    if inputs.hands:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            hands = HandField(inputs.hands, appearance=appearance, per_face=prof.hand_per_face,
+                              face_stride=prof.hand_face_stride, with_vertices=prof.hand_vertex_anchors, cache_dir=cache_dir, device=device)
+    return SceneFit(inputs.images, inputs.K, inputs.world_to_cam, inputs.object_poses, inputs.points, inputs.normals,
+                    inputs.colours, train, cfg, hands=hands, hand_present=inputs.hand_present,
+                    object_mesh=inputs.object_mesh if collisions else None, device=device)
+
+
+def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: HopgProfile, seed: int,
+                    weights: LossWeights | None, appearance: str, collisions: bool, train: list[int],
+                    held_out: list[int], config_hash: str, device: str, cache_dir: Path, progress: bool,
+                    stop_after: int | None) -> dict[str, Any]:
+    fit = build_fit(inputs, prof, seed, weights, appearance, collisions, train, device, cache_dir)
+    ckpt = files_dir(run) / CHECKPOINT
+    resumed_from = 0
+    if ckpt.is_file():
+        fit.load(ckpt)
+        resumed_from = fit.step_index
+        log.info("hopg %s: resumed at step %d from %s", capture.capture_id, resumed_from, ckpt)
+    end = prof.steps if stop_after is None else min(prof.steps, stop_after)
+
+    def on_step(f: SceneFit) -> None:
+        if f.step_index % prof.checkpoint_every == 0 or f.step_index == end:
+            f.save(ckpt)
+
+    if progress and fit.step_index < end:
+        from rich.progress import Progress
+
+        with Progress(transient=True) as bar:
+            task = bar.add_task(f"HOPG {capture.capture_id}", total=prof.steps, completed=fit.step_index)
+            fit.run(end, on_step=lambda f: (on_step(f), bar.update(task, completed=f.step_index)))
+    else:
+        fit.run(end, on_step=on_step)
+    if fit.step_index < prof.steps:
+        fit.save(ckpt)
+        return {"capture_id": capture.capture_id, "run_id": run.run_id, "stopped_at_step": fit.step_index,
+                "resumed_from_step": resumed_from, "checkpoint": str(ckpt)}
+    if fit.hands is not None and collisions and not (fit.collisions and fit.collisions[-1]["step"] == fit.step_index):
+        fit.resolve_collisions()  # the last offline phase, after the last step
+        fit.save(ckpt)
+    metrics, renders = evaluate_fit(fit, inputs, capture, held_out, train)
+    mesh = object_mesh_from_fit(fit, inputs, prof)
+    if capture.has_ground_truth and len(mesh.vertices):
+        metrics.update(surface_accuracy(fit, mesh, capture, prof.tsdf_frame_stride))
+    metrics.update({"steps": fit.step_index, "seconds_per_step": float(np.median(fit.step_seconds)) if fit.step_seconds else 0.0,
+                    "pruned_splats": fit.pruned})
+    with run.write_stage(HOPG_STAGE, config_hash=config_hash) as group:
+        write_hopg_group(group, fit, inputs, renders, held_out, metrics)
+        group.attrs.update({"profile": asdict(prof), "seed": seed, "appearance": appearance,
+                            "collisions_enabled": collisions, "source": inputs.source, "notes": inputs.notes,
+                            "lpips": fit.lpips_report, "resumed_from_step": resumed_from, "train_views": train})
+    files = files_dir(run)
+    with run.write_stage(EXPORT_STAGE, config_hash=config_hash) as group:
+        exported = write_export_group(group, fit, mesh, files, run)
+    run.set_metrics({f"hopg.{k}": v for k, v in metrics.items()})
+    ckpt.unlink(missing_ok=True)
+    return {"capture_id": capture.capture_id, "run_id": run.run_id, "source": inputs.source,
+            "resumed_from_step": resumed_from, **metrics, **exported, "notes": "; ".join(inputs.notes) or "-"}
+
+
+# ---- evaluation ------------------------------------------------------------------------------------
+def _t(a, device) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
+
+
+@torch.no_grad()
+def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: list[int],
+                 train: list[int]) -> tuple[dict[str, float], np.ndarray]:
+    """Held-out PSNR/SSIM, penetration, jitter and (with gt/) pose, hand and albedo errors.
+
+    Returns (metrics, held-out renders [F, Vh, H, W, 3] uint8)."""
+    metrics: dict[str, float] = {}
+    F, dev = fit.n_frames, fit.device
+    renders = np.zeros((F, len(held_out), fit.height, fit.width, 3), np.uint8)
+    if held_out:
+        preds, targets = [], []
+        for f in range(F):
+            r = render_frame(fit.obj, fit.background, f, fit.w2c[held_out], fit.K[held_out], fit.width, fit.height,
+                             fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f))
+            preds.append(r.image.clamp(0, 1))
+            targets.append(fit.target[f, held_out])
+            renders[f] = (r.image.clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
+        pred, target = torch.cat(preds), torch.cat(targets)
+        metrics["heldout_psnr_db"] = psnr(pred, target)
+        metrics["heldout_ssim"] = float(ssim(pred, target))
+    poses = fit.obj.poses().double().cpu().numpy()
+    metrics["object_jitter_mm"] = float(1000 * np.linalg.norm(np.diff(poses[:, :3, 3], 2, axis=0), axis=1).mean()) if F > 2 else 0.0
+    if fit.hands is not None:
+        metrics.update(hand_metrics(fit))
+    if capture.has_ground_truth:
+        metrics.update(ground_truth_metrics(fit, inputs, capture, held_out))
+    return metrics, renders
+
+
+@torch.no_grad()
+def hand_metrics(fit: SceneFit) -> dict[str, float]:
+    """Max penetration into the object (mm, over frames and hands) and hand keypoint jitter (mm)."""
+    out: dict[str, float] = {}
+    verts = {s: v.double().cpu().numpy() for s, v in fit.hands.vertices().items()}
+    if fit.reference is not None:
+        poses = fit.obj.poses().double().cpu().numpy()
+        depth = 0.0
+        for side, v in verts.items():
+            for f in np.nonzero(fit.hand_present[side])[0]:
+                canonical = (v[f] - poses[f, :3, 3]) @ poses[f, :3, :3]
+                depth = max(depth, fit.reference.query(canonical).max_depth)
+        out["max_penetration_mm"] = 1000 * depth
+    jitter = [np.linalg.norm(np.diff(v, 2, axis=0), axis=-1).mean() for v in verts.values() if len(v) > 2]
+    out["hand_jitter_mm"] = float(1000 * np.mean(jitter)) if jitter else 0.0
+    return out
+
+
+def _gt_hand_vertices(capture: Capture, side: str, pose: np.ndarray, transl: np.ndarray, betas: np.ndarray) -> np.ndarray:
+    hand = hand_model(side, dtype=torch.float64)
+    F = len(pose)
+    out = hand(torch.as_tensor(betas, dtype=torch.float64).expand(F, -1), torch.as_tensor(pose, dtype=torch.float64),
+               torch.as_tensor(transl, dtype=torch.float64))
+    return out.vertices.numpy()
+
+
+@torch.no_grad()
+def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: list[int]) -> dict[str, float]:
+    """Object pose errors before/after, hand MPVPE before/after, albedo PSNR (held-out views)."""
+    from models.hopg.evaluate import pose_errors
+    from tasks.hopg_inputs import gt_hands
+
+    gt = capture.group["gt"]
+    gt_poses = np.asarray(gt["object_to_world"][:], np.float64)
+    out: dict[str, float] = {}
+    for label, poses in (("before", inputs.object_poses), ("after", fit.obj.poses().double().cpu().numpy())):
+        rot, trans = pose_errors(poses, gt_poses)
+        out[f"object_rotation_err_deg_{label}"] = float(np.median(rot))
+        out[f"object_translation_err_mm_{label}"] = float(np.median(trans))
+    if fit.hands is not None:
+        truth, present = gt_hands(capture)
+        refined = fit.hands.vertices()
+        before, after = [], []
+        for side in fit.hands.sides:
+            if side not in truth:
+                continue
+            shown = present[side] & fit.hand_present[side]
+            gt_v = _gt_hand_vertices(capture, side, *truth[side])[shown]
+            init = inputs.hands[side]
+            init_v = _gt_hand_vertices(capture, side, init.pose, init.transl, init.betas)[shown]
+            before.append(np.linalg.norm(init_v - gt_v, axis=-1).mean(-1))
+            after.append(np.linalg.norm(refined[side].double().cpu().numpy()[shown] - gt_v, axis=-1).mean(-1))
+        if before:
+            out["hand_mpvpe_mm_before"] = float(1000 * np.mean(np.concatenate(before)))
+            out["hand_mpvpe_mm_after"] = float(1000 * np.mean(np.concatenate(after)))
+    if held_out and "albedo" in gt and capture.height == fit.height:
+        from models.hopg.evaluate import _scale_aligned
+
+        preds, targets, masks = [], [], []
+        albedo = capture.ground_truth_block("albedo", 0, fit.n_frames, held_out) / 255.0
+        labels = capture.ground_truth_block("masks", 0, fit.n_frames, held_out)
+        for f in range(fit.n_frames):
+            preds.append(render_reflectance(fit.obj, f, fit.w2c[held_out], fit.K[held_out], fit.width, fit.height,
+                                            fit.config.backend).color)
+        pred = torch.stack(preds).cpu()
+        target = torch.as_tensor(albedo, dtype=torch.float32)
+        mask = torch.as_tensor(labels == OBJECT_LABEL)
+        out["object_albedo_psnr_db"] = psnr(_scale_aligned(pred, target, mask).clamp(0, 1), target, mask)
+    return out
+
+
+@torch.no_grad()
+def object_mesh_from_fit(fit: SceneFit, inputs: HopgInputs, prof: HopgProfile) -> ObjectMesh:
+    """TSDF fusion (tasks.tsdf) of the fitted object's rendered depth in every view, every
+    ``tsdf_frame_stride``-th frame, masked by the object's rendered alpha."""
+    frames = np.arange(0, fit.n_frames, prof.tsdf_frame_stride)
+    depth = np.zeros((fit.n_frames, len(inputs.K), fit.height, fit.width), np.float32)
+    mask = np.zeros_like(depth)
+    views = list(range(len(inputs.K)))
+    for f in frames:
+        r = render_frame(fit.obj, None, int(f), fit.w2c[views], fit.K[views], fit.width, fit.height, fit.config.backend)
+        alpha = r.output.alpha.cpu().numpy()
+        depth[f] = np.where(alpha > 0.5, r.output.median_depth.cpu().numpy(), 0.0)
+        mask[f] = alpha
+    cams = DepthCameras(K=inputs.K, dist=np.zeros((len(inputs.K), 5)), world_to_cam=inputs.world_to_cam,
+                        width=fit.width, height=fit.height)
+    source = ArrayObservations(cams, mask, depth)
+    poses = fit.obj.poses().double().cpu().numpy()
+    return integrate_tsdf(source, poses, TsdfConfig(voxel_m=prof.tsdf_voxel_m, frame_stride=prof.tsdf_frame_stride,
+                                                    weight_threshold=2.0), frames=frames)
+
+
+@torch.no_grad()
+def surface_accuracy(fit: SceneFit, mesh: ObjectMesh, capture: Capture, stride: int, samples: int = 2000) -> dict[str, float]:
+    """The paper's Surface Accuracy: one-way distance from the predicted object and hand surfaces
+    (posed per frame) to the GT combined mesh of that frame; median over frames and samples, mm."""
+    from tasks.hopg_inputs import gt_hands
+
+    gt = capture.group["gt"]
+    gt_poses = np.asarray(gt["object_to_world"][:], np.float64)
+    gt_obj = trimesh.Trimesh(np.asarray(gt["object_mesh/vertices"][:]), np.asarray(gt["object_mesh/faces"][:]), process=False)
+    truth, present = gt_hands(capture)
+    gt_hand_v = {s: _gt_hand_vertices(capture, s, *truth[s]) for s in truth}
+    pred_obj = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    pred_hands = {s: v.double().cpu().numpy() for s, v in fit.hands.vertices().items()} if fit.hands else {}
+    poses = fit.obj.poses().double().cpu().numpy()
+    rng = np.random.default_rng(0)
+    dists = []
+    for f in range(0, fit.n_frames, stride):
+        parts_gt = [gt_obj.copy().apply_transform(gt_poses[f])]
+        parts_gt += [trimesh.Trimesh(gt_hand_v[s][f], hand_model(s).faces.numpy(), process=False)
+                     for s in gt_hand_v if present[s][f]]
+        combined = trimesh.util.concatenate(parts_gt)
+        pts = [trimesh.sample.sample_surface(pred_obj.copy().apply_transform(poses[f]), samples, seed=int(rng.integers(1 << 31)))[0]]
+        for side, v in pred_hands.items():
+            if fit.hand_present[side][f]:
+                pts.append(trimesh.sample.sample_surface(trimesh.Trimesh(v[f], fit.hands.faces(side).cpu().numpy(),
+                                                                         process=False), samples // 2,
+                                                         seed=int(rng.integers(1 << 31)))[0])
+        dists.append(surface_accuracy_m(np.concatenate(pts), combined))
+    d = np.concatenate(dists)
+    return {"surface_accuracy_mm_median": float(1000 * np.median(d)), "surface_accuracy_mm_mean": float(1000 * d.mean())}
+
+
+# ---- outputs ---------------------------------------------------------------------------------------
+def write_hopg_group(group, fit: SceneFit, inputs: HopgInputs, renders: np.ndarray, held_out: list[int],
+                     metrics: dict[str, float]) -> None:
+    """The ``hopg/`` layout (see the module docstring)."""
+    group.create_array("object_to_world", data=fit.obj.poses().detach().double().cpu().numpy())
+    group.create_array("object_to_world_initial", data=inputs.object_poses)
+    fields = group.create_group("fields")
+    for name, module in fit.modules().items():
+        g = fields.create_group(name)
+        for key, value in module.state_dict().items():
+            g.create_array(key, data=value.detach().cpu().numpy())
+    if fit.hands is not None:
+        hands = group.create_group("hands")
+        verts = fit.hands.vertices()
+        for side, params in fit.hands.parameters_per_frame().items():
+            h = hands.create_group(side)
+            h.create_array("pose", data=params.pose)
+            h.create_array("transl", data=params.transl)
+            h.create_array("betas", data=params.betas)
+            h.create_array("present", data=fit.hand_present[side])
+            h.create_array("vertices", data=verts[side].detach().float().cpu().numpy())
+            h.create_array("faces", data=fit.hands.faces(side).cpu().numpy())
+    r = group.create_array("heldout_renders", data=renders, chunks=(1,) + renders.shape[1:])
+    r.attrs["views"] = held_out
+    group.create_array("losses", data=np.asarray(fit.losses, np.float64))
+    group.attrs.update({"metrics": metrics, "collision_phases": fit.collisions})
+
+
+def write_export_group(group, fit: SceneFit, mesh: ObjectMesh, files: Path, run: AssetRun) -> dict[str, str]:
+    """``export/``: object mesh, hand meshes per frame, and PLY files beside the run."""
+    obj = group.create_group("object_mesh")
+    for name in ("vertices", "faces", "vertex_normals"):
+        obj.create_array(name, data=getattr(mesh, name))
+    obj.attrs.update({"frame": "canonical", "source": "hopg rendered depth", **mesh.meta})
+    out: dict[str, str] = {}
+    files.mkdir(parents=True, exist_ok=True)
+    if len(mesh.vertices):
+        tmp = write_ply(mesh, files / ".tmp-hopg_object_mesh.ply")
+        out["object_mesh_ply"] = str(tmp.replace(files / "hopg_object_mesh.ply"))
+    else:
+        obj.attrs["empty_reason"] = mesh.meta.get("empty_reason", "no vertices")
+    gauss = files / "hopg_object_gaussians.ply"
+    save_object_field(files / ".tmp-hopg_object_gaussians.ply", fit.obj)
+    (files / ".tmp-hopg_object_gaussians.ply").replace(gauss)
+    out["object_gaussians_ply"] = str(gauss)
+    if fit.hands is not None:
+        hands = group.create_group("hand_meshes")
+        for side, v in fit.hands.vertices().items():
+            h = hands.create_group(side)
+            h.create_array("vertices", data=v.detach().float().cpu().numpy())
+            h.create_array("faces", data=fit.hands.faces(side).cpu().numpy())
+    group.attrs["files"] = {k: str(Path(p).relative_to(run.path.parent)) for k, p in out.items()}
+    return out
+
+
+__all__ = ["HOPG_STAGE", "HopgProfile", "PROFILES", "profile_named", "run_hopg", "build_fit", "evaluate_fit",
+           "object_mesh_from_fit", "surface_accuracy", "SIDES"]

@@ -1,0 +1,113 @@
+"""The per-sequence HOPG job on a tiny synthetic capture with a hand (8 views, 6 frames, 40 px).
+
+Checks what the job promises at any size: the hopg/ and export/ layouts, metrics against ground
+truth, the hand moved no worse and collision-free after the offline phase, exact resume from a
+checkpoint, and clear errors for missing inputs. The acceptance figures at the issue's size are
+measured by benchmarks/hopg.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.hopg.ply import load_gaussian_columns
+from storage.asset_store import AssetStore
+from storage.capture_store import CaptureStore
+from tasks.hopg import HOPG_STAGE, HopgProfile, run_hopg
+from tasks.hopg_inputs import GtNoise, HopgInputError
+from tasks.synth.capture import SynthConfig, write_synthetic_capture
+from tasks.tracking_types import EXPORT_STAGE
+
+PROFILE = HopgProfile("test", steps=6, views_per_frame=2, max_size=None, pose_warmup_steps=2, prune_every=0,
+                      background_splats=300, collision_iterations=60, checkpoint_every=2, tsdf_voxel_m=0.004,
+                      tsdf_frame_stride=2, backend="tile")
+NOISE = GtNoise(points=600, seed=1)
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    root = tmp_path_factory.mktemp("hopg_job")
+    captures, assets = CaptureStore(root / "captures"), AssetStore(root / "assets")
+    write_synthetic_capture(captures, SynthConfig(views=8, frames=6, size=40, hands=1, seed=4, object="box"), "cap")
+    return captures, assets
+
+
+@pytest.fixture(scope="module")
+def cache(pytestconfig) -> Path:
+    return pytestconfig.cache.mkdir("hopg_tetproxy")
+
+
+def _run(stores, cache, profile: HopgProfile = PROFILE, **kw):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread: the same summation order in every run (and fastest here)
+    try:
+        return run_hopg("cap", stores[1], stores[0], profile=profile, from_gt_noise=NOISE, cache_dir=cache, **kw)
+    finally:
+        torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def job(stores, cache):
+    return _run(stores, cache)
+
+
+def test_job_commits_hopg_and_export_layouts(stores, job) -> None:
+    run = stores[1].open_run("cap", job["run_id"])
+    hopg = run.read_stage(HOPG_STAGE)
+    assert hopg["object_to_world"].shape == (6, 4, 4)
+    assert set(hopg["hands"].group_keys()) == {"right"}
+    right = hopg["hands/right"]
+    assert right["pose"].shape == (6, 16, 3) and right["vertices"].shape[0] == 6
+    assert hopg["heldout_renders"].shape == (6, 4, 40, 40, 3) and hopg["heldout_renders"].attrs["views"] == [0, 2, 4, 6]
+    assert "means" in hopg["fields/object"] and "colour_logit" in hopg["fields/background"]
+    assert np.all(np.diff(hopg["losses"][:]) < 1.0)  # finite history
+    export = run.read_stage(EXPORT_STAGE)
+    assert export["hand_meshes/right/vertices"].shape == right["vertices"].shape
+    assert export["object_mesh/vertices"].shape[0] > 0
+    ply = Path(job["object_gaussians_ply"])
+    columns = load_gaussian_columns(ply)
+    np.testing.assert_allclose(columns["x"], hopg["fields/object/means"][:, 0], atol=1e-6)
+    assert Path(job["object_mesh_ply"]).is_file()
+    assert run.stage_states[HOPG_STAGE] == "succeeded"
+    assert run.attrs["metrics"]["hopg.heldout_psnr_db"] == pytest.approx(job["heldout_psnr_db"])
+
+
+def test_job_metrics_against_ground_truth(job) -> None:
+    for key in ("heldout_psnr_db", "heldout_ssim", "object_rotation_err_deg_after", "hand_mpvpe_mm_before",
+                "hand_mpvpe_mm_after", "surface_accuracy_mm_median", "max_penetration_mm", "hand_jitter_mm"):
+        assert np.isfinite(job[key]), key
+    assert job["object_rotation_err_deg_before"] == pytest.approx(3.0)
+    assert job["object_translation_err_mm_before"] == pytest.approx(5.0)
+    assert job["heldout_psnr_db"] > 15.0
+    assert job["max_penetration_mm"] <= 1.0  # the last offline collision phase
+    # Six steps move the hand little; the offline phase may move it out of the object: never far.
+    assert job["hand_mpvpe_mm_after"] < job["hand_mpvpe_mm_before"] + 2.0
+    assert job["surface_accuracy_mm_median"] < 10.0
+
+
+def test_job_resumes_exactly_from_its_checkpoint(stores, cache, job) -> None:
+    first = _run(stores, cache, seed=7, stop_after=3, collisions=False)
+    assert first["stopped_at_step"] == 3 and Path(first["checkpoint"]).is_file()
+    run = stores[1].open_run("cap", first["run_id"])
+    assert not run.has_stage(HOPG_STAGE)
+    resumed = _run(stores, cache, seed=7, collisions=False)
+    assert resumed["run_id"] == first["run_id"] and resumed["resumed_from_step"] == 3
+    assert not Path(first["checkpoint"]).exists()
+    straight = _run(stores, cache, replace(PROFILE, checkpoint_every=1000), seed=7, collisions=False)
+    assert straight["run_id"] != resumed["run_id"] and straight["resumed_from_step"] == 0
+    a = stores[1].open_run("cap", resumed["run_id"]).read_stage(HOPG_STAGE)
+    b = stores[1].open_run("cap", straight["run_id"]).read_stage(HOPG_STAGE)
+    for name in ("object_to_world", "hands/right/pose", "losses", "fields/object/appearance.albedo_logit"):
+        np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)  # bit for bit
+
+
+def test_job_without_tracking_outputs_names_the_missing_stage(stores, cache) -> None:
+    with pytest.raises(HopgInputError, match=r"capture 'cap'.*track/"):
+        run_hopg("cap", stores[1], stores[0], profile=PROFILE, cache_dir=cache)
+    with pytest.raises(HopgInputError, match="nope"):
+        run_hopg("nope", stores[1], stores[0], profile=PROFILE, cache_dir=cache)
