@@ -1,4 +1,4 @@
-"""Benchmark: HOPG rigid fields (object + background) on a synthetic object-only capture.
+"""Benchmark: HOPG — rigid fields on an object-only capture, and the whole per-sequence job.
 
 1. Time of one full HOPG optimisation step: a temporal batch of 5 frames x 17 training
    views at 128x128 (forward + backward + Adam), decomposed appearance.
@@ -7,8 +7,15 @@
    perturbed by 3 deg / 5 mm, for the decomposed model and the 3DGS SH-colour baseline:
    median pose errors, held-out PSNR (4 of 21 views) and albedo PSNR on object pixels.
 
-Usage: python benchmarks/hopg.py [--quick] [--steps 60] [--size 48] [--views-per-frame 2] [--threads 1]
-Without ``--quick`` the table is appended to benchmarks/RESULTS.md.
+3. ``--parts job``: the ``cpu`` profile job (``tasks.hopg.run_hopg``) on a synthetic capture with
+   two hands (21 views x 30 frames at 128 px) from GT-perturbed inputs (object 3 deg / 5 mm, hand
+   joints 10 deg, hand 5 mm): wall time, time per step next to the paper's ~0.6 s on an A100, and
+   the issue's figures against their targets; ``--ablations`` adds the job without the offline
+   collision phase (penetration) and with the baseline colour model (albedo).
+
+Usage: python benchmarks/hopg.py [--parts step,fit,job] [--ablations] [--quick] [--steps 300] [--size 128]
+       [--views-per-frame 4] [--points 3000] [--threads 1]
+Without ``--quick`` the tables are appended to benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -23,7 +30,8 @@ import torch
 
 from models.hopg.evaluate import albedo_psnr, heldout_psnr, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
-from models.hopg.fit import FitConfig, fit_scene, photometric_loss
+from models.hopg.figures import save_panels, scene_panels
+from models.hopg.fit import FitConfig, SceneFit, photometric_loss
 from models.hopg.losses import LossWeights, normal_depth_consistency, pose_smoothness
 from models.hopg.optim import build_optimizer
 from models.hopg.scene import camera_centres, render_frame
@@ -62,11 +70,16 @@ def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: 
 
 
 def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int, views_per_frame: int) -> dict:
-    cfg = FitConfig(steps=steps, views_per_frame=views_per_frame, appearance=appearance, lr_final_factor=0.3,
-                         background_splats=1000, pose_warmup_steps=min(10, steps // 5), backend="tile")
+    # Appearance settles for a fifth of the run before poses move; every rate decays to 1 %: Adam's
+    # steps are ~lr whatever the gradient, so only a small final rate lets poses settle (at 0.1 the
+    # pose noise floor from random view subsets was ~1 deg / 1.3 mm even when started at GT).
+    cfg = FitConfig(steps=steps, views_per_frame=views_per_frame, appearance=appearance, lr_final_factor=0.01,
+                    background_splats=1000, pose_warmup_steps=steps // 5, backend="tile")
     t0 = time.perf_counter()
-    res = fit_scene(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
-                          problem.normals, problem.colours, train, cfg)
+    fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+                   problem.normals, problem.colours, train, cfg)
+    fit.run()
+    res = fit.result()
     seconds = time.perf_counter() - t0
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
     w2c, K = t(problem.world_to_cam), t(problem.K)
@@ -75,51 +88,113 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
             "psnr": heldout_psnr(res.object_field, res.background, t(problem.images) / 255.0, w2c, K, HELD_OUT),
             "albedo": albedo_psnr(res.object_field, t(problem.albedo), torch.as_tensor(problem.object_mask),
                                   w2c, K, HELD_OUT),
-            "seconds": seconds, "lpips": res.lpips, "pruned": res.pruned}
+            "seconds": seconds, "lpips": res.lpips, "pruned": res.pruned,
+            "panels": scene_panels(fit, 2, HELD_OUT[1], problem.albedo[2, HELD_OUT[1]])}
+
+
+JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < before / 2",
+               "object_rotation_err_deg_after": "<= 0.5", "object_translation_err_mm_after": "<= 1",
+               "max_penetration_mm": "<= 1", "surface_accuracy_mm_median": "<= 2.35 (paper)"}
+
+
+def job_rows(root: Path, ablations: bool, quick: bool) -> tuple[list[list[str]], str]:
+    """Run the cpu-profile job (and its ablations) on a synthetic capture with two hands."""
+    from dataclasses import replace
+
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureStore
+    from tasks.hopg import PROFILES, run_hopg
+    from tasks.hopg_inputs import GtNoise
+    from tasks.synth.capture import SynthConfig, write_synthetic_capture
+
+    captures, assets = CaptureStore(root / "captures"), AssetStore(root / "assets")
+    views, frames, size = (9, 6, 48) if quick else (21, 30, 128)
+    write_synthetic_capture(captures, SynthConfig(views=views, frames=frames, size=size, hands=2, seed=5), "job")
+    profile = replace(PROFILES["cpu"], steps=4) if quick else PROFILES["cpu"]
+    cases = [("HOPG job, cpu profile", {})]
+    if ablations:
+        cases += [("ablation: no offline collision phase", {"collisions": False}),
+                  ("ablation: baseline colour model", {"appearance": "baseline"})]
+    rows = []
+    for label, kw in cases:
+        t0 = time.perf_counter()
+        m = run_hopg("job", assets, captures, profile=profile, from_gt_noise=GtNoise(), **kw)
+        wall = time.perf_counter() - t0
+        rows.append([label, f"{wall:.0f} s", f"{m['seconds_per_step']:.2f} s ({m['seconds_per_step'] / 0.6:.1f}x the paper's 0.6 s)",
+                     f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}",
+                     f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m['max_penetration_mm']:.2f}",
+                     f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}"])
+    rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline"])
+    note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed 5; 4 held-out views; "
+            f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
+    return rows, note
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
-    ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--size", type=int, default=48)
-    ap.add_argument("--views-per-frame", type=int, default=2)
-    ap.add_argument("--points", type=int, default=1500)
+    ap.add_argument("--parts", default="step,fit,job", help="comma-separated: step, fit, job")
+    ap.add_argument("--ablations", action="store_true", help="job without collisions and with the baseline colours")
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--views-per-frame", type=int, default=4)
+    ap.add_argument("--points", type=int, default=3000)
     ap.add_argument("--step-reps", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.quick:
         args.steps, args.size, args.points = 4, 32, 500
+    parts = set(args.parts.split(","))
     train = [v for v in range(21) if v not in HELD_OUT]
     rows = []
+    lpips_note = ""
     with tempfile.TemporaryDirectory() as tmp:
-        step_size = 32 if args.quick else 128
-        step_problem = build_problem(Path(tmp) / "step", step_size, 5, args.points)
-        build_s, step_s = time_full_step(step_problem, train, args.step_reps)
-        _, joint_s = time_full_step(step_problem, train, 1, learn_scales=True)
-        label = f"one HOPG step, 5 frames x 17 views, {step_size}px, {args.points} obj + 2000 bg splats"
-        rows.append([f"{label}, background jointly rendered (before)", f"{joint_s:.1f} s", "", "", "", ""])
-        rows.append([f"{label}, static backdrop (built once: {build_s:.1f} s)",
-                     f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", ""])
-        problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points)
-        r0, t0 = pose_errors(problem.init_poses, problem.gt_poses)
-        rows.append(["initial poses", "", f"{np.median(r0):.2f}", f"{np.median(t0):.2f}", "", ""])
-        for appearance in ("decomposed", "baseline"):
-            fig = fit_figures(problem, train, appearance, args.steps, args.views_per_frame)
-            rows.append([f"fit {appearance}, {args.size}px, {args.steps} steps x 5 frames x {args.views_per_frame} views",
-                         f"{fig['seconds']:.0f} s", f"{fig['rot']:.2f}", f"{fig['trans']:.2f}", f"{fig['psnr']:.2f}",
-                         f"{fig['albedo']['aligned']:.2f} ({fig['albedo']['raw']:.2f} raw)"])
-            lpips_note = fig["lpips"]
-    header = ["case", "time", "median rot err (deg)", "median trans err (mm)", "held-out PSNR (dB)",
-              "albedo PSNR, scale-aligned (dB)"]
-    table = markdown_table(header, rows)
-    print(table)
-    print(lpips_note)
-    if not args.quick:
-        append_results("HOPG rigid fields: step time and synthetic fit (benchmarks/hopg.py)",
-                       table + f"\n\n{lpips_note}. Synthetic box, checker texture, seed 17 (roughness 0.19, "
-                       "specular 0.58), 21 views (4 held out), 5 frames at 30 fps, 600 deg/s peak rotation, tile backend on CPU.")
+        if "step" in parts:
+            step_size = 32 if args.quick else 128
+            step_problem = build_problem(Path(tmp) / "step", step_size, 5, args.points)
+            build_s, step_s = time_full_step(step_problem, train, args.step_reps)
+            _, joint_s = time_full_step(step_problem, train, 1, learn_scales=True)
+            label = f"one HOPG step, 5 frames x 17 views, {step_size}px, {args.points} obj + 2000 bg splats"
+            rows.append([f"{label}, background jointly rendered (before)", f"{joint_s:.1f} s", "", "", "", ""])
+            rows.append([f"{label}, static backdrop (built once: {build_s:.1f} s)",
+                         f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", ""])
+        if "fit" in parts:
+            problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points)
+            r0, t0 = pose_errors(problem.init_poses, problem.gt_poses)
+            rows.append(["initial poses", "", f"{np.median(r0):.2f}", f"{np.median(t0):.2f}", "", ""])
+            panels = []
+            for appearance in ("decomposed", "baseline"):
+                fig = fit_figures(problem, train, appearance, args.steps, args.views_per_frame)
+                panels.append(fig["panels"])
+                rows.append([f"fit {appearance}, {args.size}px, {args.steps} steps x 5 frames x {args.views_per_frame} views",
+                             f"{fig['seconds']:.0f} s", f"{fig['rot']:.2f}", f"{fig['trans']:.2f}", f"{fig['psnr']:.2f}",
+                             f"{fig['albedo']['aligned']:.2f} ({fig['albedo']['raw']:.2f} raw)"])
+                lpips_note = fig["lpips"]
+            rows.append(["target (issue 6)", "", "<= 0.5", "<= 1", ">= 30", "decomposed > baseline"])
+            if not args.quick:  # held-out view 5, frame 2: decomposed (top) and baseline (bottom)
+                print(save_panels(panels, Path(__file__).resolve().parents[1] / "docs" / "hopg_rigid_fit.png"))
+        if rows:
+            header = ["case", "time", "median rot err (deg)", "median trans err (mm)", "held-out PSNR (dB)",
+                      "albedo PSNR, scale-aligned (dB)"]
+            table = markdown_table(header, rows)
+            print(table)
+            print(lpips_note)
+            if not args.quick:
+                append_results("HOPG rigid fields: step time and synthetic fit (benchmarks/hopg.py)",
+                               table + f"\n\n{lpips_note}. Synthetic box, checker texture, seed 17 (roughness 0.19, "
+                               "specular 0.58), 21 views (4 held out), 5 frames at 30 fps, 600 deg/s peak rotation, "
+                               "tile backend on CPU.")
+        if "job" in parts:
+            job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick)
+            header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm)",
+                      "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
+                      "object albedo PSNR (dB)"]
+            table = markdown_table(header, job)
+            print(table)
+            print(note)
+            if not args.quick:
+                append_results("HOPG per-sequence job, cpu profile (benchmarks/hopg.py --parts job)", table + "\n\n" + note)
 
 
 if __name__ == "__main__":

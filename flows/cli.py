@@ -208,6 +208,41 @@ def track(
 
 
 @app.command()
+def hopg(
+    capture_id: Annotated[str, typer.Argument(help="Capture id (see `hostpg ls`).")],
+    profile: Annotated[str, typer.Option(help="Schedule: cpu (minutes here) | paper (30k steps, for a GPU).")] = "cpu",
+    from_gt_noise: Annotated[bool, typer.Option("--from-gt-noise", help="Start from the capture's ground truth perturbed (object 3 deg / 5 mm, hand joints 10 deg, hand 5 mm) instead of track/ + host/.")] = False,
+    steps: Annotated[Optional[int], typer.Option(help="Override the profile's steps.")] = None,
+    appearance: Annotated[str, typer.Option(help="decomposed (HOPG) | baseline (3DGS SH colour).")] = "decomposed",
+    no_collisions: Annotated[bool, typer.Option("--no-collisions", help="Skip the offline collision phases.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the fit (and of the GT noise).")] = 0,
+    device: Annotated[Optional[str], typer.Option(help="cpu | cuda (default: settings).")] = None,
+) -> None:
+    """HOPG: fit object, hands and background as 2D Gaussians; writes hopg/ and export/ (resumes a killed run)."""
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureStore
+    from tasks.hopg import run_hopg
+    from tasks.hopg_inputs import GtNoise, HopgInputError
+    from tasks.tracking_types import TrackingInputError
+
+    settings = _settings()
+    try:
+        summary = run_hopg(capture_id, AssetStore(settings.assets_dir), CaptureStore(settings.captures_dir),
+                           profile=profile, from_gt_noise=GtNoise(seed=seed) if from_gt_noise else None, seed=seed,
+                           steps=steps, appearance=appearance, collisions=not no_collisions,
+                           device=device or settings.torch_device, progress=sys.stderr.isatty())
+    except (HopgInputError, TrackingInputError, ValueError) as exc:
+        _fail(str(exc))
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(show_header=False, title=f"hopg {capture_id} -> run {summary['run_id']}")
+    for key, value in summary.items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    Console().print(table)
+
+
+@app.command()
 def train(
     preset: Annotated[str, typer.Option("--config", help="HOST preset (tiny | paper).")] = "tiny",
     seeds: Annotated[str, typer.Option(help="Training capture seeds, e.g. 1000-1039 (synthesised if missing).")] = "1000-1039",

@@ -248,6 +248,7 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
     files = files_dir(run)
     with run.write_stage(EXPORT_STAGE, config_hash=config_hash) as group:
         exported = write_export_group(group, fit, mesh, files, run)
+    exported["preview_png"] = str(write_preview(fit, inputs, held_out or train, files / "hopg_preview.png"))
     run.set_metrics({f"hopg.{k}": v for k, v in metrics.items()})
     ckpt.unlink(missing_ok=True)
     return {"capture_id": capture.capture_id, "run_id": run.run_id, "source": inputs.source,
@@ -413,6 +414,19 @@ def surface_accuracy(fit: SceneFit, mesh: ObjectMesh, capture: Capture, stride: 
 
 
 # ---- outputs ---------------------------------------------------------------------------------------
+def write_preview(fit: SceneFit, inputs: HopgInputs, views: list[int], path: Path) -> Path:
+    """A picture for operators: GT | render | albedo | specular | normals of the middle frame in a
+    held-out view and, with hands, the initial and refined hand meshes over the image."""
+    from models.hopg.figures import hand_overlay_panels, save_panels, scene_panels
+
+    frame, view = fit.n_frames // 2, views[len(views) // 2]
+    rows = [scene_panels(fit, frame, view)]
+    if fit.hands is not None:
+        rows.append(hand_overlay_panels(fit, inputs.hands, frame, view))
+    tmp = save_panels(rows, path.with_name(f".tmp-{path.name}"))
+    return tmp.replace(path)
+
+
 def write_hopg_group(group, fit: SceneFit, inputs: HopgInputs, renders: np.ndarray, held_out: list[int],
                      metrics: dict[str, float]) -> None:
     """The ``hopg/`` layout (see the module docstring)."""

@@ -13,7 +13,7 @@ from flows.cli import app
 from conftest import make_landing
 
 runner = CliRunner()
-COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval"]
+COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval", "hopg"]
 
 
 def test_console_script_help_lists_every_command() -> None:
@@ -53,6 +53,12 @@ def test_ingest_info_and_ls(home: Path, tmp_path: Path) -> None:
     refused = runner.invoke(app, ["ingest", str(bad)])
     assert refused.exit_code == 1
     assert "ingest refused" in refused.output and "no calibration found" in refused.output
+
+    no_tracking = runner.invoke(app, ["hopg", "rig-a"])
+    assert no_tracking.exit_code == 1
+    assert "capture 'rig-a'" in no_tracking.output and "track/" in no_tracking.output
+    not_synthetic = runner.invoke(app, ["hopg", "rig-a", "--from-gt-noise"])
+    assert not_synthetic.exit_code == 1 and "need gt/" in not_synthetic.output
 
     listing = runner.invoke(app, ["ls", "--json"])
     rows = {r["capture_id"]: r for r in map(json.loads, listing.output.splitlines())}

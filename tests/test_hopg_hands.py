@@ -148,7 +148,7 @@ def test_image_loss_gradients_reach_pose_translation_and_mlp(hands, proxies):
         assert mlp[-2].grad.abs().sum() > 0 and mlp[0].grad.abs().sum() > 0
     opt = build_optimizer({"hands": field, "object": obj}, hand_learning_rates())
     rates = {grp["name"]: (grp["lr"], len(grp["params"])) for grp in opt.param_groups}
-    assert rates["deformation_mlp"] == (1e-4, 20) and rates["hand_pose"] == (2e-3, 2)
+    assert rates["deformation_mlp"] == (1e-5, 20) and rates["hand_pose"] == (2e-3, 2)
     assert rates["hand_transl"] == (3e-4, 2) and rates["log_scales"][1] == 3
 
 

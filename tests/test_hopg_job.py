@@ -73,6 +73,10 @@ def test_job_commits_hopg_and_export_layouts(stores, job) -> None:
     columns = load_gaussian_columns(ply)
     np.testing.assert_allclose(columns["x"], hopg["fields/object/means"][:, 0], atol=1e-6)
     assert Path(job["object_mesh_ply"]).is_file()
+    import cv2
+
+    preview = cv2.imread(job["preview_png"])
+    assert preview is not None and preview.shape[0] >= 2 * 192  # scene row + hand overlay row
     assert run.stage_states[HOPG_STAGE] == "succeeded"
     assert run.attrs["metrics"]["hopg.heldout_psnr_db"] == pytest.approx(job["heldout_psnr_db"])
 

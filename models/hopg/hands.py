@@ -69,9 +69,10 @@ def hand_learning_rates() -> dict[str, float]:
     """Adam rates of the hand-specific parameters, to merge into ``build_optimizer``'s rates.
 
     Adam's step is about lr per coordinate: radians for the pose delta, metres for the
-    translation delta; the pose MLP's weights get a small rate (its offsets are metres).
+    translation delta. The pose MLP's weights get a small rate: its offsets are metres and sum
+    256 hidden units, so each weight's step moves them ~256x the rate.
     """
-    return {"hand_pose": 2e-3, "hand_transl": 3e-4, "deformation_mlp": 1e-4}
+    return {"hand_pose": 2e-3, "hand_transl": 3e-4, "deformation_mlp": 1e-5}
 
 
 class HandParameters(NamedTuple):
@@ -83,15 +84,26 @@ class HandParameters(NamedTuple):
 
 
 class _VolumetricHand(VolumetricHand):
-    """:class:`VolumetricHand` whose pose MLP is registered as ``deformation_mlp`` (the rate key)."""
+    """:class:`VolumetricHand` whose pose MLP is registered as ``deformation_mlp`` (the rate key)
+    and whose offsets have zero mean over the tet vertices.
+
+    Zero mean: ARAP and the Laplacian of offsets are blind to a rigid shift of the whole
+    offset field, so without it the MLP and the pose translation describe the same motion and
+    the MLP wanders (started at ground truth, the hand drifted 8 mm in 40 steps at the former
+    rate 1e-4; 0.8 mm at 1e-5; the translation part is now removed outright).
+    """
 
     def __init__(self, hand: HandModel, proxy: TetProxy) -> None:
         super().__init__(hand, proxy)
         self.deformation_mlp = self._modules.pop("mlp")
 
     @property
-    def mlp(self) -> nn.Module:  # VolumetricHand.forward reads self.mlp
-        return self.deformation_mlp
+    def mlp(self):  # VolumetricHand.forward reads self.mlp
+        return self._centred_offsets
+
+    def _centred_offsets(self, coords: Tensor, pose: Tensor) -> Tensor:
+        offsets = self.deformation_mlp(coords, pose)
+        return offsets - offsets.mean(dim=-2, keepdim=True)
 
 
 class HandSide(nn.Module):
