@@ -97,7 +97,7 @@ JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < be
                "max_penetration_mm": "<= 1", "surface_accuracy_mm_median": "<= 2.35 (paper)"}
 
 
-def job_rows(root: Path, ablations: bool, quick: bool) -> tuple[list[list[str]], str]:
+def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False) -> tuple[list[list[str]], str]:
     """Run the cpu-profile job (and its ablations) on a synthetic capture with two hands."""
     from dataclasses import replace
 
@@ -111,7 +111,7 @@ def job_rows(root: Path, ablations: bool, quick: bool) -> tuple[list[list[str]],
     views, frames, size = (9, 6, 48) if quick else (21, 30, 128)
     write_synthetic_capture(captures, SynthConfig(views=views, frames=frames, size=size, hands=2, seed=5), "job")
     profile = replace(PROFILES["cpu"], steps=4) if quick else PROFILES["cpu"]
-    cases = [("HOPG job, cpu profile", {})]
+    cases = [] if skip_main else [("HOPG job, cpu profile", {})]
     if ablations:
         cases += [("ablation: no offline collision phase", {"collisions": False}),
                   ("ablation: baseline colour model", {"appearance": "baseline"})]
@@ -122,7 +122,7 @@ def job_rows(root: Path, ablations: bool, quick: bool) -> tuple[list[list[str]],
         wall = time.perf_counter() - t0
         rows.append([label, f"{wall:.0f} s", f"{m['seconds_per_step']:.2f} s ({m['seconds_per_step'] / 0.6:.1f}x the paper's 0.6 s)",
                      f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}",
-                     f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m['max_penetration_mm']:.2f}",
+                     f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m.get('max_penetration_mm', float('nan')):.2f}",
                      f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}"])
     rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline"])
     note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed 5; 4 held-out views; "
@@ -135,6 +135,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
     ap.add_argument("--parts", default="step,fit,job", help="comma-separated: step, fit, job")
     ap.add_argument("--ablations", action="store_true", help="job without collisions and with the baseline colours")
+    ap.add_argument("--only-ablations", action="store_true", help="with --ablations: skip the main job run")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--views-per-frame", type=int, default=4)
@@ -186,7 +187,7 @@ def main() -> None:
                                "specular 0.58), 21 views (4 held out), 5 frames at 30 fps, 600 deg/s peak rotation, "
                                "tile backend on CPU.")
         if "job" in parts:
-            job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick)
+            job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
                       "object albedo PSNR (dB)"]

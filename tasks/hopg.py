@@ -283,24 +283,28 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
     poses = fit.obj.poses().double().cpu().numpy()
     metrics["object_jitter_mm"] = float(1000 * np.linalg.norm(np.diff(poses[:, :3, 3], 2, axis=0), axis=1).mean()) if F > 2 else 0.0
     if fit.hands is not None:
-        metrics.update(hand_metrics(fit))
+        reference = fit.reference
+        if reference is None and inputs.object_mesh is not None:  # collisions off: still measured
+            reference = ReferenceSurface(*inputs.object_mesh, label="object")
+        metrics.update(hand_metrics(fit, reference))
     if capture.has_ground_truth:
         metrics.update(ground_truth_metrics(fit, inputs, capture, held_out))
     return metrics, renders
 
 
 @torch.no_grad()
-def hand_metrics(fit: SceneFit) -> dict[str, float]:
-    """Max penetration into the object (mm, over frames and hands) and hand keypoint jitter (mm)."""
+def hand_metrics(fit: SceneFit, reference: ReferenceSurface | None) -> dict[str, float]:
+    """Max penetration into the object (mm, over frames and hands; needs the closed object mesh)
+    and hand vertex jitter (mm)."""
     out: dict[str, float] = {}
     verts = {s: v.double().cpu().numpy() for s, v in fit.hands.vertices().items()}
-    if fit.reference is not None:
+    if reference is not None:
         poses = fit.obj.poses().double().cpu().numpy()
         depth = 0.0
         for side, v in verts.items():
             for f in np.nonzero(fit.hand_present[side])[0]:
                 canonical = (v[f] - poses[f, :3, 3]) @ poses[f, :3, :3]
-                depth = max(depth, fit.reference.query(canonical).max_depth)
+                depth = max(depth, reference.query(canonical).max_depth)
         out["max_penetration_mm"] = 1000 * depth
     jitter = [np.linalg.norm(np.diff(v, 2, axis=0), axis=-1).mean() for v in verts.values() if len(v) > 2]
     out["hand_jitter_mm"] = float(1000 * np.mean(jitter)) if jitter else 0.0

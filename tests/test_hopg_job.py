@@ -102,6 +102,7 @@ def test_job_resumes_exactly_from_its_checkpoint(stores, cache, job) -> None:
     resumed = _run(stores, cache, seed=7, collisions=False)
     assert resumed["run_id"] == first["run_id"] and resumed["resumed_from_step"] == 3
     assert not Path(first["checkpoint"]).exists()
+    assert np.isfinite(resumed["max_penetration_mm"])  # measured even with the collision phase off
     straight = _run(stores, cache, replace(PROFILE, checkpoint_every=1000), seed=7, collisions=False)
     assert straight["run_id"] != resumed["run_id"] and straight["resumed_from_step"] == 0
     a = stores[1].open_run("cap", resumed["run_id"]).read_stage(HOPG_STAGE)
