@@ -459,7 +459,7 @@ def demo(
     for key, value in scores.values.items():
         typer.echo(f"    {LABELS[key]:<40} {value:8.3f}")
     typer.echo(f"done in {time.perf_counter() - started:.1f} s. Next: `hostpg ls`, `hostpg info demo-synthetic`, "
-               "`hostpg track demo`, `hostpg hopg demo-synthetic --from-gt-noise` (HOPG, ~15 min on 2 cores)")
+               "`hostpg track demo`, `hostpg hopg demo-synthetic --from-gt-noise` (HOPG, 10-20 min on 2 cores)")
 
 
 if __name__ == "__main__":
