@@ -32,7 +32,7 @@ from models.hand import hand_model
 from models.hand.collision import ReferenceSurface
 from models.hopg.fields import OBJECT_LABEL
 from models.hopg.fit import FitConfig, SceneFit
-from models.hopg.hands import SIDES, HandField
+from models.hopg.hands import HandField
 from models.hopg.losses import LossWeights, psnr, ssim
 from models.hopg.ply import save_object_field
 from models.hopg.scene import render_frame, render_reflectance
@@ -311,7 +311,8 @@ def hand_metrics(fit: SceneFit, reference: ReferenceSurface | None) -> dict[str,
     return out
 
 
-def _gt_hand_vertices(capture: Capture, side: str, pose: np.ndarray, transl: np.ndarray, betas: np.ndarray) -> np.ndarray:
+def _hand_vertices(side: str, pose: np.ndarray, transl: np.ndarray, betas: np.ndarray) -> np.ndarray:
+    """Posed vertices [F, V, 3] of the built-in hand (the synthetic captures' hand) for F frames."""
     hand = hand_model(side, dtype=torch.float64)
     F = len(pose)
     out = hand(torch.as_tensor(betas, dtype=torch.float64).expand(F, -1), torch.as_tensor(pose, dtype=torch.float64),
@@ -340,9 +341,9 @@ def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, he
             if side not in truth:
                 continue
             shown = present[side] & fit.hand_present[side]
-            gt_v = _gt_hand_vertices(capture, side, *truth[side])[shown]
+            gt_v = _hand_vertices(side, *truth[side])[shown]
             init = inputs.hands[side]
-            init_v = _gt_hand_vertices(capture, side, init.pose, init.transl, init.betas)[shown]
+            init_v = _hand_vertices(side, init.pose, init.transl, init.betas)[shown]
             before.append(np.linalg.norm(init_v - gt_v, axis=-1).mean(-1))
             after.append(np.linalg.norm(refined[side].double().cpu().numpy()[shown] - gt_v, axis=-1).mean(-1))
         if before:
@@ -395,7 +396,8 @@ def surface_accuracy(fit: SceneFit, mesh: ObjectMesh, capture: Capture, stride: 
     gt_poses = np.asarray(gt["object_to_world"][:], np.float64)
     gt_obj = trimesh.Trimesh(np.asarray(gt["object_mesh/vertices"][:]), np.asarray(gt["object_mesh/faces"][:]), process=False)
     truth, present = gt_hands(capture)
-    gt_hand_v = {s: _gt_hand_vertices(capture, s, *truth[s]) for s in truth}
+    gt_hand_v = {s: _hand_vertices(s, *truth[s]) for s in truth}
+    gt_hand_faces = {s: hand_model(s).faces.numpy() for s in truth}
     pred_obj = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     pred_hands = {s: v.double().cpu().numpy() for s, v in fit.hands.vertices().items()} if fit.hands else {}
     poses = fit.obj.poses().double().cpu().numpy()
@@ -403,7 +405,7 @@ def surface_accuracy(fit: SceneFit, mesh: ObjectMesh, capture: Capture, stride: 
     dists = []
     for f in range(0, fit.n_frames, stride):
         parts_gt = [gt_obj.copy().apply_transform(gt_poses[f])]
-        parts_gt += [trimesh.Trimesh(gt_hand_v[s][f], hand_model(s).faces.numpy(), process=False)
+        parts_gt += [trimesh.Trimesh(gt_hand_v[s][f], gt_hand_faces[s], process=False)
                      for s in gt_hand_v if present[s][f]]
         combined = trimesh.util.concatenate(parts_gt)
         pts = [trimesh.sample.sample_surface(pred_obj.copy().apply_transform(poses[f]), samples, seed=int(rng.integers(1 << 31)))[0]]
@@ -486,4 +488,4 @@ def write_export_group(group, fit: SceneFit, mesh: ObjectMesh, files: Path, run:
 
 
 __all__ = ["HOPG_STAGE", "HopgProfile", "PROFILES", "profile_named", "run_hopg", "build_fit", "evaluate_fit",
-           "object_mesh_from_fit", "surface_accuracy", "SIDES"]
+           "object_mesh_from_fit", "surface_accuracy"]

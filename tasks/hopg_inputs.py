@@ -23,10 +23,9 @@ import trimesh
 import zarr
 
 from models.hopg.hands import SIDES, HandParameters
+from models.hopg.scene import DISPLAY_GAMMA
 from storage.capture_store import Capture
-from tasks.tracking_types import HOST_STAGE, TRACK_STAGE, TrackingInputError
 
-DISPLAY_GAMMA = 2.2
 
 
 class HopgInputError(ValueError):
@@ -238,7 +237,7 @@ def inputs_from_run(capture: Capture, track: zarr.Group, host: zarr.Group | None
             betas, pose, trans, visible = (np.asarray(host[k][:], np.float64)
                                            for k in ("hand_betas", "hand_pose", "hand_trans", "hand_visible"))
         except KeyError as exc:
-            raise TrackingInputError(f"{where}: host/ lacks hand outputs ({exc})") from exc
+            raise HopgInputError(f"{where}: host/ lacks hand outputs ({exc})") from exc
         for h, side in enumerate(SIDES):
             shown = visible[:, h] > min_visible
             if shown.any():
@@ -250,4 +249,4 @@ def inputs_from_run(capture: Capture, track: zarr.Group, host: zarr.Group | None
 
 
 __all__ = ["HopgInputs", "HopgInputError", "GtNoise", "load_frames", "project_colours", "gt_hands",
-           "inputs_from_gt_noise", "inputs_from_run", "HOST_STAGE", "TRACK_STAGE"]
+           "inputs_from_gt_noise", "inputs_from_run"]

@@ -201,3 +201,13 @@ class SHColourAppearance(nn.Module):
 
 
 Appearance = DecomposedAppearance | SHColourAppearance
+
+
+def make_appearance(kind: str, colours: Tensor, sh_degree: int | None = None) -> Appearance:
+    """The appearance model by name: "decomposed" (HOPG; transfer/light degree, default 2) or
+    "baseline" (3DGS SH colour; colour degree, default 3), initialised from linear colours [N, 3]."""
+    if kind == "decomposed":
+        return DecomposedAppearance(colours, sh_degree=sh_degree or 2)
+    if kind == "baseline":
+        return SHColourAppearance(colours, sh_degree=3 if sh_degree is None else sh_degree)
+    raise ValueError(f"appearance must be 'decomposed' or 'baseline', got {kind!r}")

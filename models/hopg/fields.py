@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .appearance import Appearance, DecomposedAppearance, SHColourAppearance, ShadingInputs, logit
+from .appearance import Appearance, ShadingInputs, logit, make_appearance
 from .rigid import frame_from_normals, matrix_to_quat, quat_multiply, quat_to_matrix, se3_exp
 from .sh import fibonacci_sphere
 
@@ -79,12 +79,7 @@ class ObjectField(nn.Module):
         self.register_buffer("initial_poses", initial_poses.to(torch.float64).clone())
         self.pose_rotation = nn.Parameter(torch.zeros(len(initial_poses), 3, dtype=dt, device=dev))
         self.pose_translation = nn.Parameter(torch.zeros(len(initial_poses), 3, dtype=dt, device=dev))
-        if appearance == "decomposed":
-            self.appearance: Appearance = DecomposedAppearance(colours, sh_degree=sh_degree or 2)
-        elif appearance == "baseline":
-            self.appearance = SHColourAppearance(colours, sh_degree=3 if sh_degree is None else sh_degree)
-        else:
-            raise ValueError(f"appearance must be 'decomposed' or 'baseline', got {appearance!r}")
+        self.appearance: Appearance = make_appearance(appearance, colours, sh_degree)
 
     @property
     def num_gaussians(self) -> int:

@@ -55,7 +55,7 @@ from models.hand.volumetric import (
     canonical_tet_proxy,
 )
 
-from .appearance import Appearance, DecomposedAppearance, SHColourAppearance, ShadingInputs, logit
+from .appearance import Appearance, SHColourAppearance, ShadingInputs, logit, make_appearance
 from .fields import Splats, nearest_neighbour_spacing
 from .rigid import matrix_to_quat
 
@@ -144,12 +144,7 @@ class HandSide(nn.Module):
         self.log_scales = nn.Parameter(torch.log(scale_factor * spacing)[:, None].expand(g, 2).clone())
         self.opacity_logit = nn.Parameter(torch.full((g,), float(logit(torch.tensor(opacity))), dtype=dt, device=dev))
         colours = albedo.to(dt).to(dev).expand(g, 3).clone()
-        if appearance == "decomposed":
-            self.appearance: Appearance = DecomposedAppearance(colours, sh_degree=sh_degree or 2)
-        elif appearance == "baseline":
-            self.appearance = SHColourAppearance(colours, sh_degree=3 if sh_degree is None else sh_degree)
-        else:
-            raise ValueError(f"appearance must be 'decomposed' or 'baseline', got {appearance!r}")
+        self.appearance: Appearance = make_appearance(appearance, colours, sh_degree)
 
     @property
     def layout(self) -> AnchorLayout:
