@@ -77,6 +77,19 @@ def test_mask_cross_entropy_by_hand() -> None:
     assert math.isclose(got.terms["mask"].item(), expected, rel_tol=1e-6)
 
 
+def test_mask_class_weights_make_the_rare_class_count_more() -> None:
+    # two pixels, both predicted as background: one really background, one really object
+    logits = torch.tensor([[2.0, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0]]).T.reshape(1, 1, 1, 4, 1, 2)
+    masks = torch.tensor([0, 3]).reshape(1, 1, 1, 1, 2)
+    nll_bg = -math.log(math.e**2 / (math.e**2 + 3))
+    nll_obj = -math.log(1 / (math.e**2 + 3))
+    for weights in [(1.0, 1.0, 1.0, 1.0), (1.0, 2.0, 2.0, 5.0)]:
+        loss = HOSTLoss(LossWeights(mask_class_weights=weights), hands=HANDS)
+        got = loss(output(F=1, H=1, W=2, seg_logits=logits), HOSTTargets(masks=masks)).terms["mask"].item()
+        expected = (weights[0] * nll_bg + weights[3] * nll_obj) / (weights[0] + weights[3])
+        assert math.isclose(got, expected, rel_tol=1e-6)
+
+
 def rot_x(angle: float) -> torch.Tensor:
     c, s = math.cos(angle), math.sin(angle)
     return torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])

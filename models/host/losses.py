@@ -39,6 +39,9 @@ class LossWeights:
     depth: float = 0.5
     point: float = 0.5
     mask: float = 1.0
+    mask_class_weights: tuple[float, ...] = (1.0, 2.0, 2.0, 5.0)
+    """Cross-entropy weight per class (bg, left, right, object): the object covers 1-5 % of the
+    pixels, and with equal weights a small model never predicts it (shipped tiny model: IoU 0)."""
     obj: float = 1.0
     hand: float = 1.0
     trans: float = 5.0
@@ -177,7 +180,9 @@ class HOSTLoss(nn.Module):
         if t.masks is not None:
             _check_dense("masks", t.masks, out.seg_logits.shape[:3] + out.seg_logits.shape[4:])
             logits = out.seg_logits.flatten(0, 2)
-            terms["mask"] = F.cross_entropy(logits, t.masks.flatten(0, 2).long(), ignore_index=255)
+            class_weights = torch.tensor(w.mask_class_weights, dtype=logits.dtype, device=logits.device)
+            terms["mask"] = F.cross_entropy(logits, t.masks.flatten(0, 2).long(), weight=class_weights,
+                                            ignore_index=255)
             weighted.append(w.mask * terms["mask"])
         return weighted
 
