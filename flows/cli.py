@@ -16,9 +16,10 @@ app = typer.Typer(
 
 
 def _settings():
+    from flows.runtime import configure
     from storage.settings import get_settings
 
-    settings = get_settings()
+    settings = configure(get_settings())  # before any flow module imports prefect
     logging.basicConfig(level=settings.log_level, stream=sys.stderr,
                         format='{"t":"%(asctime)s","level":"%(levelname)s","logger":"%(name)s","msg":"%(message)s"}')
     return settings
@@ -242,6 +243,108 @@ def hopg(
     Console().print(table)
 
 
+def _print_capture_result(result: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    ok = "[green]succeeded[/]" if result["success"] else f"[red]failed[/]: {result['failure_reason']}"
+    table = Table("stage", "state", "seconds", title=f"{result['capture_id']} run {result.get('run_id') or '-'}: {ok}")
+    for stage, state in result.get("stage_states", {}).items():
+        seconds = result.get("stage_timings", {}).get(stage)
+        table.add_row(stage, state, f"{seconds:.1f}" if seconds is not None else "")
+    Console(width=160).print(table)
+    if result.get("asset_path"):
+        typer.echo(f"assets: {result['asset_path']}\nfiles:  {result['files']}")
+
+
+_PREDICTIONS_HELP = "host (run the HOST network) | gt-noise (synthetic captures: GT + tracking noise as HOST's outputs)."
+
+
+@app.command()
+def run(
+    capture_id: Annotated[str, typer.Argument(help="Capture id (see `hostpg ls`).")],
+    model: Annotated[str, typer.Option(help="champion (registry, else shipped) | shipped | a checkpoint path.")] = "champion",
+    profile: Annotated[str, typer.Option(help="HOPG schedule: cpu | paper.")] = "cpu",
+    predictions: Annotated[str, typer.Option(help=_PREDICTIONS_HELP)] = "host",
+    hopg_steps: Annotated[Optional[int], typer.Option(help="Override the profile's HOPG steps.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of HOPG.")] = 0,
+) -> None:
+    """Process one capture: HOST -> PGO -> ICP -> HOPG -> export -> quality (a Prefect flow; re-runs skip finished stages)."""
+    _settings()
+    from flows.process import process_capture
+
+    try:
+        result = process_capture(capture_id, model=model, profile=profile, predictions=predictions, seed=seed,
+                                 hopg_steps=hopg_steps)
+    except ValueError as exc:
+        _fail(str(exc))
+    _print_capture_result(result)
+    if not result["success"]:
+        raise typer.Exit(2)
+
+
+@app.command()
+def batch(
+    capture_ids: Annotated[list[str], typer.Argument(help="Capture ids, or 'pending' (every capture without a successful run).")],
+    model: Annotated[str, typer.Option(help="champion | shipped | a checkpoint path.")] = "champion",
+    profile: Annotated[str, typer.Option(help="HOPG schedule: cpu | paper.")] = "cpu",
+    predictions: Annotated[str, typer.Option(help=_PREDICTIONS_HELP)] = "host",
+    hopg_steps: Annotated[Optional[int], typer.Option(help="Override the profile's HOPG steps.")] = None,
+    name: Annotated[Optional[str], typer.Option(help="Batch name (the MLflow parent run).")] = None,
+) -> None:
+    """Process many captures: HOST + tracking per capture, HOPG jobs in parallel on Ray; failures are recorded, never fatal."""
+    _settings()
+    from flows.process import process_batch
+
+    ids: list[str] | str = "pending" if capture_ids == ["pending"] else capture_ids
+    try:
+        summary = process_batch(ids, model=model, profile=profile, predictions=predictions, hopg_steps=hopg_steps,
+                                batch_name=name)
+    except ValueError as exc:
+        _fail(str(exc))
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table("capture", "run", "result", "hopg s", title=f"{summary['batch']}: {summary['succeeded']}/"
+                  f"{summary['captures']} succeeded in {summary['wall_seconds']:.0f} s")
+    for r in summary["results"]:
+        hopg_s = r.get("stage_timings", {}).get("hopg")
+        table.add_row(r["capture_id"], r.get("run_id") or "-", "[green]ok[/]" if r["success"] else
+                      f"[red]{r['failure_reason']}[/]", f"{hopg_s:.0f}" if hopg_s else "")
+    Console(width=200).print(table)
+    typer.echo(f"MLflow parent run {summary['mlflow_run_id']} (experiment hostpg-processing)")
+
+
+@app.command()
+def watch(
+    directory: Annotated[Optional[Path], typer.Argument(help="Landing directory (default: HOSTPG_HOME/landing).")] = None,
+    interval: Annotated[float, typer.Option(help="Seconds between scans.")] = 60.0,
+    once: Annotated[bool, typer.Option("--once", help="Scan once and exit.")] = False,
+    stable: Annotated[float, typer.Option(help="Seconds a folder without READY must stay unchanged.")] = 30.0,
+    predictions: Annotated[str, typer.Option(help=_PREDICTIONS_HELP)] = "host",
+) -> None:
+    """Watch a landing directory: ingest each complete new folder once (READY marker or stable size), then process it."""
+    import time
+
+    settings = _settings()
+    from flows.landing import watch_landing
+
+    root = directory or settings.landing_dir
+    if not root.is_dir():
+        _fail(f"landing directory {root} does not exist")
+    while True:
+        report = watch_landing(str(root), stable_s=stable, predictions=predictions)
+        for cid in report["ingested"]:
+            outcome = report["processed"].get(cid)
+            typer.echo(f"{cid}: ingested" + ("" if outcome is None else
+                                              f", {'succeeded' if outcome['success'] else 'failed: ' + str(outcome['failure_reason'])}"))
+        for folder, reason in report["failed"].items():
+            typer.echo(f"{folder}: ingest failed: {reason}")
+        if once:
+            return
+        time.sleep(interval)
+
+
 @app.command()
 def train(
     preset: Annotated[str, typer.Option("--config", help="HOST preset (tiny | paper).")] = "tiny",
@@ -406,12 +509,14 @@ def synth(
 @app.command()
 def demo(
     views: Annotated[int, typer.Option(help="Cameras on the ring.")] = 21,
-    frames: Annotated[int, typer.Option(help="Frames to render.")] = 30,
-    size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 128,
+    frames: Annotated[int, typer.Option(help="Frames to render.")] = 12,
+    size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 96,
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
+    hopg_steps: Annotated[int, typer.Option(help="HOPG steps (the cpu profile has 150; fewer keep the demo short).")] = 60,
+    predictions: Annotated[str, typer.Option(help=_PREDICTIONS_HELP)] = "host",
 ) -> None:
-    """Synthesize a capture (with ground truth) as a landing folder, ingest it, run HOST on it and
-    score HOST against the ground truth."""
+    """Synthesize a 21-camera capture (with ground truth) as a landing folder, ingest it as a user
+    would, run the whole pipeline on it (process_capture with the shipped model) and print a summary."""
     import shutil
     import time
 
@@ -428,7 +533,7 @@ def demo(
     shutil.rmtree(landing, ignore_errors=True)
     started = time.perf_counter()
     typer.echo(f"1/3 synthesizing {views} cameras x {frames} frames at {size}x{size} (seed {seed}) "
-               f"-> capture demo-synthetic + landing folder {landing}")
+               f"-> capture demo-synthetic (with ground truth) + landing folder {landing}")
     truth = write_synthetic_capture(store, SynthConfig(views=views, frames=frames, size=size, seed=seed),
                                     "demo-synthetic", landing=landing, overwrite=True,
                                     progress=sys.stderr.isatty())
@@ -437,29 +542,27 @@ def demo(
     typer.echo("2/3 ingesting the landing folder as a user's capture would be -> capture demo")
     summary = ingest_capture(landing, store, Manifest(settings.manifest_dir), capture_id="demo",
                              overwrite=True, progress=sys.stderr.isatty())
-    ingested = store.open("demo")
-    a = ingested.chunk(0, summary.n_frames).astype(np.float64)
+    a = store.open("demo").chunk(0, summary.n_frames).astype(np.float64)
     b = truth.chunk(0, summary.n_frames).astype(np.float64)
     psnr = 10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12))
-    print_capture_info("demo")
-    typer.echo(f"video round trip: PSNR {psnr:.1f} dB against the rendered frames; ground truth "
-               f"(masks, depth, albedo, poses, hand parameters) is in capture demo-synthetic")
-    from storage.asset_store import AssetStore
-    from tasks.host_evaluation import LABELS, score_host_outputs
-    from tasks.host_inference import infer_capture
-    from tasks.tracking_types import HOST_STAGE
+    typer.echo(f"    {summary.n_views} views x {summary.n_frames} frames; video round trip PSNR {psnr:.1f} dB")
+    typer.echo(f"3/3 process_capture demo-synthetic (the same frames plus ground truth): HOST "
+               f"({'shipped/champion model' if predictions == 'host' else 'GT + noise stand-in'}) -> PGO -> ICP "
+               f"-> HOPG ({hopg_steps} steps, on Ray) -> export -> quality")
+    from flows.process import process_capture
 
-    typer.echo("3/3 HOST (shipped tiny model) over the capture in sliding windows of 5 frames")
-    t0 = time.perf_counter()
-    assets = AssetStore(settings.assets_dir)
-    host = infer_capture("demo", assets, store, device=settings.torch_device, progress=sys.stderr.isatty())
-    run = assets.open_run("demo", host["run_id"], mode="r")
-    scores = score_host_outputs(run.read_stage(HOST_STAGE), truth)
-    typer.echo(f"    {host['windows']} windows in {time.perf_counter() - t0:.1f} s -> {host['run_path']}/host")
-    for key, value in scores.values.items():
-        typer.echo(f"    {LABELS[key]:<40} {value:8.3f}")
-    typer.echo(f"done in {time.perf_counter() - started:.1f} s. Next: `hostpg ls`, `hostpg info demo-synthetic`, "
-               "`hostpg track demo`, `hostpg hopg demo-synthetic --from-gt-noise` (HOPG, 10-20 min on 2 cores)")
+    result = process_capture("demo-synthetic", model="champion", predictions=predictions, hopg_steps=hopg_steps)
+    _print_capture_result(result)
+    metrics = result.get("metrics", {})
+    shown = [(k, v) for k, v in sorted(metrics.items()) if k.startswith(("quality.", "track.icp_rotation",
+                                                                         "track.icp_translation"))]
+    for key, value in shown:
+        typer.echo(f"    {key:<48} {value:10.3f}")
+    typer.echo(f"done in {time.perf_counter() - started:.1f} s: "
+               + ("succeeded" if result["success"] else f"failed ({result['failure_reason']})"))
+    typer.echo(f"next: `hostpg ls`, `hostpg info demo-synthetic`; MLflow: `.venv/bin/mlflow ui --backend-store-uri "
+               f"{settings.effective_mlflow_uri}`; Prefect: `PREFECT_HOME={settings.home / 'prefect'} "
+               ".venv/bin/prefect server start` (the flow runs are in its database)")
 
 
 if __name__ == "__main__":

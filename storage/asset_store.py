@@ -64,18 +64,19 @@ class AssetRun:
     def stage_states(self) -> dict[str, str]:
         return dict(self.group.attrs.get("stage_states", {}))
 
-    def _merge_attr(self, name: str, values: dict[str, Any]) -> None:
+    def merge_attr(self, name: str, values: dict[str, Any]) -> None:
+        """Merge ``values`` into the dict attribute ``name`` (one writer per run: the flow)."""
         merged = dict(self.group.attrs.get(name, {}))
         merged.update(values)
         self.group.attrs[name] = merged
 
     def set_stage_state(self, stage: str, state: StageState, reason: str | None = None) -> None:
-        self._merge_attr("stage_states", {stage: state})
+        self.merge_attr("stage_states", {stage: state})
         if reason is not None:
-            self._merge_attr("stage_errors", {stage: reason})
+            self.merge_attr("stage_errors", {stage: reason})
 
     def set_metrics(self, metrics: dict[str, float]) -> None:
-        self._merge_attr("metrics", {k: float(v) for k, v in metrics.items()})
+        self.merge_attr("metrics", {k: float(v) for k, v in metrics.items()})
 
     def set_outcome(self, success: bool, failure_reason: str | None = None) -> None:
         self.group.attrs.update({"success": bool(success), "failure_reason": failure_reason})
@@ -125,8 +126,8 @@ class AssetRun:
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         self.set_stage_state(stage, "succeeded")
-        self._merge_attr("stage_timings", {stage: seconds})
-        self._merge_attr("stage_config_hashes", {stage: config_hash})
+        self.merge_attr("stage_timings", {stage: seconds})
+        self.merge_attr("stage_config_hashes", {stage: config_hash})
 
     def size_bytes(self) -> int:
         return directory_size(self.path)

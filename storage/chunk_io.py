@@ -27,6 +27,10 @@ FRAMES_COMPRESSOR = zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="bitsh
 # Flat chunk files: "/" would cost three mkdir calls per image at ingest.
 FRAMES_CHUNK_KEY_ENCODING = {"name": "default", "separator": "."}
 _BLOSC = Blosc(cname="lz4", clevel=5, shuffle=Blosc.BITSHUFFLE)
+
+
+class ChunkError(ValueError):
+    """A chunk file on disk that cannot be decoded; the message names the file."""
 _POOL = ThreadPoolExecutor(max_workers=max(2, min(8, os.cpu_count() or 2)),
                            thread_name_prefix="hostpg-chunk-io")
 
@@ -53,12 +57,16 @@ class ChunkLayout:
         """The chunk's file path as a string (hot path: no Path objects)."""
         return self._prefix + self.separator.join(map(str, index))
 
-    def decode(self, data: bytes) -> np.ndarray:
-        if self.compressor == "blosc":
-            data = _BLOSC.decode(data)
-        elif self.compressor == "zstd":
-            data = Zstd().decode(data)
-        return np.frombuffer(data, dtype=self.dtype).reshape(self.chunks)
+    def decode(self, data: bytes, where: str = "chunk") -> np.ndarray:
+        try:
+            if self.compressor == "blosc":
+                data = _BLOSC.decode(data)
+            elif self.compressor == "zstd":
+                data = Zstd().decode(data)
+            return np.frombuffer(data, dtype=self.dtype).reshape(self.chunks)
+        except (RuntimeError, ValueError) as exc:  # numcodecs raises RuntimeError on damaged bytes
+            raise ChunkError(f"{where}: cannot decode ({len(data)} bytes, {self.compressor or 'raw'}): the "
+                             f"file is damaged or truncated ({exc})") from exc
 
     def encode(self, chunk: np.ndarray) -> bytes:
         arr = np.ascontiguousarray(chunk, dtype=self.dtype)  # blosc takes its typesize from it
@@ -74,7 +82,7 @@ class ChunkLayout:
                 data = handle.read()
         except FileNotFoundError:  # zarr does not write chunks equal to the fill value
             return np.full(self.chunks, self.fill_value, dtype=self.dtype)
-        return self.decode(data)
+        return self.decode(data, self.key(index))
 
     def write(self, index: Sequence[int], chunk: np.ndarray) -> None:
         key = self.key(index)

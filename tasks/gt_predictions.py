@@ -46,6 +46,9 @@ class NoiseModel:
     depth_noise_m: float = 0.002
     depth_missing_fraction: float = 0.05
     depth_downscale: int = 1
+    hand_joint_rotation_deg: float = 10.0
+    hand_rotation_deg: float = 3.0
+    hand_translation_m: float = 0.005
     seed: int = 0
 
     def to_attrs(self) -> dict:
@@ -55,6 +58,49 @@ class NoiseModel:
     def exact(cls) -> "NoiseModel":
         return cls(rotation_noise_deg=0.0, rotation_drift_deg_per_frame=0.0, translation_noise_m=0.0,
                    outlier_fraction=0.0, depth_noise_m=0.0, depth_missing_fraction=0.0)
+
+
+def random_rotation_vectors(rng: np.random.Generator, shape: tuple[int, ...], angle_deg: float) -> np.ndarray:
+    """Rotation vectors [*shape, 3] of exactly ``angle_deg`` about uniformly random axes."""
+    axis = rng.normal(size=shape + (3,))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    return axis * np.radians(angle_deg)
+
+
+def compose_axis_angle(a: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Axis-angle of R(a) @ R(delta), elementwise over [..., 3]."""
+    R = Rotation.from_rotvec(a.reshape(-1, 3)) * Rotation.from_rotvec(delta.reshape(-1, 3))
+    return R.as_rotvec().reshape(a.shape)
+
+
+def perturb_hand(pose: np.ndarray, trans: np.ndarray, rng: np.random.Generator, joint_deg: float,
+                 rotation_deg: float, translation_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """MANO-layout pose [F, 16, 3] and translation [F, 3] perturbed per frame (see NoiseModel)."""
+    F = len(pose)
+    pose = pose.copy()
+    pose[:, 1:] = compose_axis_angle(pose[:, 1:], random_rotation_vectors(rng, (F, 15), joint_deg))
+    pose[:, 0] = compose_axis_angle(pose[:, 0], random_rotation_vectors(rng, (F,), rotation_deg))
+    d = rng.normal(size=(F, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return pose, trans + translation_m * d
+
+
+def gt_hand_predictions(capture: Capture, noise: NoiseModel) -> dict[str, np.ndarray]:
+    """Stand-in HOST hand outputs in host/'s layout (hand_betas [N, 2, 10], hand_pose [N, 2, 16, 3],
+    hand_trans [N, 2, 3], hand_visible [N, 2]) from a synthetic capture's GT plus ``noise``.
+
+    A hand counts as seen in every view of the frames it is present in."""
+    g = capture.group["gt"]["hands"]
+    betas, pose, trans, present = (np.asarray(g[k][:], np.float64) for k in ("betas", "pose", "trans", "present"))
+    rng = np.random.default_rng(noise.seed + 7919)  # its own stream: the window noise stays as it was
+    N = len(pose)
+    out = {"hand_betas": np.repeat(betas[None], N, axis=0), "hand_pose": pose.copy(), "hand_trans": trans.copy(),
+           "hand_visible": present.astype(np.float64)}
+    for h in range(pose.shape[1]):
+        out["hand_pose"][:, h], out["hand_trans"][:, h] = perturb_hand(
+            pose[:, h], trans[:, h], rng, noise.hand_joint_rotation_deg, noise.hand_rotation_deg,
+            noise.hand_translation_m)
+    return {k: v.astype(np.float32) for k, v in out.items()}
 
 
 def _random_rotations(rng: np.random.Generator, n: int, rms_deg: float) -> np.ndarray:

@@ -135,11 +135,13 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
              profile: str | HopgProfile = "cpu", from_gt_noise: GtNoise | None = None, seed: int = 0,
              steps: int | None = None, weights: LossWeights | None = None, appearance: str = "decomposed",
              collisions: bool = True, device: str = "cpu", cache_dir: Path | None = None,
-             progress: bool = False, stop_after: int | None = None) -> dict[str, Any]:
+             progress: bool = False, stop_after: int | None = None, run: AssetRun | None = None) -> dict[str, Any]:
     """Run (or resume) the HOPG job of one capture; returns a summary with the metrics.
 
     steps / weights / appearance / collisions override the profile (ablations). ``stop_after``
     ends the process's work after that many steps with the checkpoint written (a test of resuming).
+    ``run``: the asset run to read track/ + host/ from and write into (the pipeline's run); by
+    default the latest run with track/ (or, from GT noise, a new run), resuming a matching checkpoint.
     """
     prof = profile_named(profile) if isinstance(profile, str) else profile
     if steps is not None:
@@ -159,10 +161,13 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
     if from_gt_noise is not None:
         inputs = inputs_from_gt_noise(capture, from_gt_noise, prof.max_size, train)
     else:
-        target_run = _latest_run_with(assets, cid, TRACK_STAGE)
+        target_run = run if run is not None else _latest_run_with(assets, cid, TRACK_STAGE)
         if target_run is None:
             raise HopgInputError(f"capture {cid!r}: no asset run under {assets.root / cid} has tracking outputs "
                                  "(track/); run `hostpg track` first, or use --from-gt-noise on a synthetic capture")
+        if not target_run.has_stage(TRACK_STAGE):
+            raise HopgInputError(f"capture {cid!r} run {target_run.run_id!r}: no committed track/ "
+                                 f"(state: {target_run.stage_states.get(TRACK_STAGE, 'never run')})")
         host_run = target_run if target_run.has_stage(HOST_STAGE) else _latest_run_with(assets, cid, HOST_STAGE)
         where = f"capture {cid!r} run {target_run.run_id!r}"
         inputs = inputs_from_run(capture, target_run.read_stage(TRACK_STAGE),
@@ -170,7 +175,12 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
     options = {"weights": asdict(weights or LossWeights()), "appearance": appearance, "collisions": collisions,
                "source_attrs": inputs.source_attrs, "track_run": target_run.run_id if target_run else None}
     config_hash = job_hash(capture, prof, seed, inputs.source, options)
-    run = _resumable_run(assets, cid, config_hash)
+    if run is not None:
+        if run.attrs.get("hopg_config_hash") != config_hash:  # a checkpoint of another config is stale
+            (files_dir(run) / CHECKPOINT).unlink(missing_ok=True)
+            run.group.attrs["hopg_config_hash"] = config_hash
+    else:
+        run = _resumable_run(assets, cid, config_hash)
     if run is None:
         run = target_run or assets.create_run(cid, config_hash=config_hash, extra_attrs={"hopg_source": inputs.source,
                                                                                         **inputs.source_attrs})
@@ -324,10 +334,13 @@ def _hand_vertices(side: str, pose: np.ndarray, transl: np.ndarray, betas: np.nd
 def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: list[int]) -> dict[str, float]:
     """Object pose errors before/after, hand MPVPE before/after, albedo PSNR (held-out views)."""
     from models.hopg.evaluate import pose_errors
+    from tasks.gt_predictions import align_to_first_frame
     from tasks.hopg_inputs import gt_hands
 
     gt = capture.group["gt"]
     gt_poses = np.asarray(gt["object_to_world"][:], np.float64)
+    if inputs.source == "track":  # tracking's canonical frame is the first frame's (R_0 = I)
+        gt_poses = align_to_first_frame(gt_poses)
     out: dict[str, float] = {}
     for label, poses in (("before", inputs.object_poses), ("after", fit.obj.poses().double().cpu().numpy())):
         rot, trans = pose_errors(poses, gt_poses)

@@ -25,6 +25,7 @@ import zarr
 from models.hopg.hands import SIDES, HandParameters
 from models.hopg.scene import DISPLAY_GAMMA
 from storage.capture_store import Capture
+from tasks.gt_predictions import perturb_hand, random_rotation_vectors
 
 
 
@@ -130,22 +131,6 @@ def project_colours(points: np.ndarray, normals: np.ndarray, poses: np.ndarray, 
     return np.where(count[:, None] > 0, acc / np.maximum(count, 1)[:, None], 0.5)
 
 
-def _random_rotation_vectors(rng: np.random.Generator, shape: tuple[int, ...], angle_deg: float) -> np.ndarray:
-    axis = rng.normal(size=shape + (3,))
-    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
-    return axis * np.radians(angle_deg)
-
-
-def _compose_axis_angle(a: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Axis-angle of R(a) @ R(delta), elementwise over [..., 3]."""
-    out = np.empty_like(a)
-    flat_a, flat_d, flat_o = a.reshape(-1, 3), delta.reshape(-1, 3), out.reshape(-1, 3)
-    for i in range(len(flat_a)):
-        R = cv2.Rodrigues(flat_a[i])[0] @ cv2.Rodrigues(flat_d[i])[0]
-        flat_o[i] = cv2.Rodrigues(R)[0][:, 0]
-    return out
-
-
 def gt_hands(capture: Capture) -> tuple[dict[str, HandParameters], dict[str, np.ndarray]]:
     """Ground-truth hand parameters and presence per side present in any frame."""
     g = capture.group["gt"]["hands"]
@@ -169,7 +154,7 @@ def inputs_from_gt_noise(capture: Capture, noise: GtNoise = GtNoise(), max_size:
     poses = np.asarray(gt["object_to_world"][:], np.float64)
     F = len(poses)
     init = poses.copy()
-    rot = _random_rotation_vectors(rng, (F,), noise.object_rotation_deg)
+    rot = random_rotation_vectors(rng, (F,), noise.object_rotation_deg)
     direction = rng.normal(size=(F, 3))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     for f in range(F):
@@ -187,12 +172,9 @@ def inputs_from_gt_noise(capture: Capture, noise: GtNoise = GtNoise(), max_size:
     hands, present = gt_hands(capture)
     perturbed = {}
     for side, (pose, trans, betas) in hands.items():
-        pose = pose.copy()
-        pose[:, 1:] = _compose_axis_angle(pose[:, 1:], _random_rotation_vectors(rng, (F, 15), noise.joint_rotation_deg))
-        pose[:, 0] = _compose_axis_angle(pose[:, 0], _random_rotation_vectors(rng, (F,), noise.hand_rotation_deg))
-        d = rng.normal(size=(F, 3))
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        perturbed[side] = HandParameters(pose, trans + noise.hand_translation_mm / 1000 * d, betas)
+        pose, trans = perturb_hand(pose, trans, rng, noise.joint_rotation_deg, noise.hand_rotation_deg,
+                                   noise.hand_translation_mm / 1000)
+        perturbed[side] = HandParameters(pose, trans, betas)
     return HopgInputs(images, K, w2c, init, np.asarray(points), np.asarray(normals), colours, perturbed, present,
                       (np.asarray(mesh.vertices), np.asarray(mesh.faces)), [], "gt_noise", {"noise": noise.to_attrs()})
 

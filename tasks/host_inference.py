@@ -33,7 +33,7 @@ from models.host.data import resize_images
 from models.host.geometry import scale_intrinsics
 from models.host.network import HOST
 from models.host.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from storage.asset_store import AssetStore
+from storage.asset_store import AssetRun, AssetStore
 from storage.capture_store import Capture, CaptureError, CaptureStore
 from tasks.tracking_types import (HOST_STAGE, DepthCameras, TrackingInputError, WindowPredictions,
                                   create_host_group, write_host_windows)
@@ -235,8 +235,9 @@ def run_inference(capture: Capture, model: HOST, group: Any, config: InferenceCo
 
 def infer_capture(capture_id: str, assets: AssetStore, captures: CaptureStore, model: str | Path | None = None,
                   config: InferenceConfig = InferenceConfig(), device: str | torch.device = "cpu",
-                  run_id: str | None = None, progress: bool = False) -> dict[str, Any]:
-    """``hostpg infer``: a new asset run whose ``host/`` stage holds HOST's outputs for the capture."""
+                  run_id: str | None = None, progress: bool = False, run: AssetRun | None = None,
+                  config_hash: str | None = None) -> dict[str, Any]:
+    """``hostpg infer``: HOST's outputs for the capture as ``host/`` of ``run`` (default: a new run)."""
     try:
         capture = captures.open(capture_id)
     except CaptureError as exc:
@@ -244,10 +245,11 @@ def infer_capture(capture_id: str, assets: AssetStore, captures: CaptureStore, m
     path = resolve_model(model)
     net = load_checkpoint(path)
     version = f"file:{path.name}"
-    run = assets.create_run(capture.capture_id, run_id, model_version=version,
-                            extra_attrs={"host_model": str(path)})
+    if run is None:
+        run = assets.create_run(capture.capture_id, run_id, model_version=version,
+                                extra_attrs={"host_model": str(path)})
     started = time.perf_counter()
-    with run.write_stage(HOST_STAGE) as group:
+    with run.write_stage(HOST_STAGE, config_hash=config_hash) as group:
         summary = run_inference(capture, net, group, config, device=device, progress=progress)
         group.attrs["model"] = str(path)
     summary.update(run_id=run.run_id, model=str(path), seconds=time.perf_counter() - started,

@@ -1,10 +1,11 @@
 """The tracking stage: window predictions + dense maps -> PGO -> ICP + fusion -> TSDF mesh.
 
-``run_tracking`` is the pure computation (arrays in, dataclasses out). ``track_capture`` is the
-stage entry point: it reads HOST's ``host/`` outputs from the capture's latest asset run that has
-them (or, with ``from_gt_noise``, makes them from a synthetic capture's ground truth and stores
-them as that run's ``host/``), runs the computation and commits ``track/`` and ``export/`` into a
-new asset run under ``assets/<capture_id>/``. It returns a small summary dict.
+``run_tracking`` is the pure computation (arrays in, dataclasses out). The pipeline runs it as two
+stages on one asset run: ``pose_graph_stage`` (host/ -> pgo/) and ``icp_stage`` (host/ + pgo/ ->
+track/ and export/). ``track_capture`` (the ``hostpg track`` command) is both on a new run: it
+reads HOST's ``host/`` outputs from the capture's latest asset run that has them (or, with
+``from_gt_noise``, makes them from a synthetic capture's ground truth and stores them as that
+run's ``host/``). Each returns a small summary dict.
 """
 
 from __future__ import annotations
@@ -21,12 +22,12 @@ import zarr
 
 from storage.asset_store import AssetRun, AssetStore
 from storage.capture_store import Capture, CaptureError, CaptureStore
-from tasks.gt_predictions import (GroundTruthObservations, NoiseModel, canonical_gt_mesh, surface_accuracy_m,
-                                  trajectory_errors, window_predictions_from_gt)
+from tasks.gt_predictions import (GroundTruthObservations, NoiseModel, canonical_gt_mesh, gt_hand_predictions,
+                                  surface_accuracy_m, trajectory_errors, window_predictions_from_gt)
 from tasks.icp import IcpConfig, icp_refine
 from tasks.pose_graph import PoseGraphConfig, optimise_pose_graph
 from tasks.tracking_types import (EXPORT_STAGE, FLAG_DEGENERATE, FLAG_NAMES, FLAG_REJECTED, HOST_STAGE,
-                                  TRACK_STAGE, FrameObservation, IcpResult, ObjectMesh, ObservationSource,
+                                  PGO_STAGE, TRACK_STAGE, FrameObservation, IcpResult, ObjectMesh, ObservationSource,
                                   PoseGraphResult, TrackingInputError, WindowPredictions,
                                   read_host_predictions, write_host_predictions)
 from tasks.tsdf import TsdfConfig, integrate_tsdf, write_ply
@@ -104,18 +105,23 @@ def run_tracking(windows: WindowPredictions, source: ObservationSource, config: 
     if source.n_frames != windows.n_frames:
         raise TrackingInputError(f"{windows.n_frames} frames of window predictions but {source.n_frames} "
                                  "frames of dense maps")
-    pgo = optimise_pose_graph(windows, config.pose_graph)
+    return run_icp_fusion(optimise_pose_graph(windows, config.pose_graph), source, config, progress)
+
+
+def run_icp_fusion(pgo: PoseGraphResult, source: ObservationSource, config: TrackConfig = TrackConfig(),
+                   progress: bool = False) -> TrackingOutputs:
+    """ICP + fusion from the PGO poses, then the TSDF mesh of the accepted frames."""
     if progress:
         from rich.progress import Progress
 
         with Progress(transient=True) as bar:
-            task = bar.add_task("ICP + fusion", total=windows.n_frames)
+            task = bar.add_task("ICP + fusion", total=source.n_frames)
             icp = icp_refine(source, pgo.object_to_world, config.icp, on_frame=lambda f: bar.advance(task))
     else:
         icp = icp_refine(source, pgo.object_to_world, config.icp)
     good = np.flatnonzero((icp.flags & FLAG_REJECTED) == 0)
     stride = max(1, config.tsdf.frame_stride)
-    frames = good[::stride] if len(good) else np.arange(0, windows.n_frames, stride)
+    frames = good[::stride] if len(good) else np.arange(0, source.n_frames, stride)
     mesh = integrate_tsdf(source, icp.object_to_world, config.tsdf, frames=frames)
     ambiguous = bool(icp.flagged(FLAG_DEGENERATE).mean() >= config.ambiguous_fraction)
     return TrackingOutputs(pgo, icp, mesh, ambiguous, symmetry_axis(icp) if ambiguous else np.zeros(3))
@@ -196,42 +202,112 @@ def track_capture(capture: str | Capture, assets: AssetStore, captures: CaptureS
     the capture's ground truth with that noise (written as the new run's host/ too).
     """
     config = config or TrackConfig()
-    if isinstance(capture, str):
-        if captures is None:
-            raise TrackingInputError(f"capture {capture!r}: pass the CaptureStore to open it by id")
-        try:
-            capture = captures.open(capture)
-        except CaptureError as exc:
-            raise TrackingInputError(f"track: capture {capture!r}: {exc}") from exc
+    capture = open_capture(capture, captures, "track")
     cid = capture.capture_id
     if from_gt_noise is not None:
-        windows, _ = window_predictions_from_gt(_gt_poses(capture), from_gt_noise, config.window_size,
-                                                config.stride)
         source_label, source_attrs = "gt_noise", {"noise": from_gt_noise.to_attrs()}
+        host_run = None
     else:
         host_run = latest_host_run(assets, cid)
-        where = f"capture {cid!r} run {host_run.run_id!r} host/"
-        windows, dense = read_host_predictions(host_run.read_stage(HOST_STAGE), where)
         source_label, source_attrs = "host", {"host_run": host_run.run_id}
-    if windows.n_frames != capture.n_frames:
-        raise TrackingInputError(f"capture {cid!r}: predictions cover {windows.n_frames} frames, the capture "
-                                 f"has {capture.n_frames}")
     config_hash = config.hash(capture.content_hash, source_label, source_attrs)
+    if host_run is not None:  # check before creating a run, so a bad host/ leaves nothing behind
+        _read_host(host_run, capture)
     run = assets.create_run(cid, run_id, config_hash=config_hash,
                             extra_attrs={"track_source": source_label, **source_attrs})
     if from_gt_noise is not None:
-        # The stand-in predictions become this run's host/ (HOST's layout), streamed frame by frame,
-        # and are read back from there: the same path as real HOST outputs, and nothing big in memory.
-        with run.write_stage(HOST_STAGE, config_hash=config_hash) as group:
-            write_host_predictions(group, windows, GroundTruthObservations(capture, from_gt_noise, with_colours=False),
-                                   stride=config.stride)
-            group.attrs["source"] = "gt_noise"
-        windows, dense = read_host_predictions(run.read_stage(HOST_STAGE), f"capture {cid!r} run {run.run_id!r} host/")
-    source = ImageColours(dense, capture)
-    outputs = run_tracking(windows, source, config, progress=progress)
+        write_gt_noise_host(run, capture, from_gt_noise, config, config_hash)
+    pose_graph_stage(run, capture, config, host_run=host_run, config_hash=config_hash)
+    return icp_stage(run, capture, config, host_run=host_run, config_hash=config_hash, progress=progress)
+
+
+def open_capture(capture: str | Capture, captures: CaptureStore | None, stage: str) -> Capture:
+    """An opened Capture from an id or a Capture; errors name the stage and the capture."""
+    if not isinstance(capture, str):
+        return capture
+    if captures is None:
+        raise TrackingInputError(f"capture {capture!r}: pass the CaptureStore to open it by id")
+    try:
+        return captures.open(capture)
+    except CaptureError as exc:
+        raise TrackingInputError(f"{stage}: capture {capture!r}: {exc}") from exc
+
+
+def write_gt_noise_host(run: AssetRun, capture: Capture, noise: NoiseModel, config: TrackConfig,
+                        config_hash: str | None = None) -> dict[str, Any]:
+    """Stand-in HOST outputs from a synthetic capture's ground truth plus noise, as the run's host/.
+
+    Streamed frame by frame in HOST's layout, so tracking reads them through the same path as real
+    HOST outputs, with nothing big in memory."""
+    windows, _ = window_predictions_from_gt(_gt_poses(capture), noise, config.window_size, config.stride)
+    with run.write_stage(HOST_STAGE, config_hash=config_hash) as group:
+        write_host_predictions(group, windows, GroundTruthObservations(capture, noise, with_colours=False),
+                               stride=config.stride)
+        if "hands" in capture.group["gt"]:
+            for name, value in gt_hand_predictions(capture, noise).items():
+                group.create_array(name, data=value)
+        group.attrs.update({"source": "gt_noise", "noise": noise.to_attrs()})
+    return {"source": "gt_noise", "windows": int(len(windows.window_starts))}
+
+
+def _read_host(run: AssetRun, capture: Capture) -> tuple[WindowPredictions, ObservationSource]:
+    where = f"capture {capture.capture_id!r} run {run.run_id!r} host/"
+    windows, dense = read_host_predictions(run.read_stage(HOST_STAGE), where)
+    if windows.n_frames != capture.n_frames:
+        raise TrackingInputError(f"{where}: predictions cover {windows.n_frames} frames, the capture "
+                                 f"has {capture.n_frames}")
+    return windows, dense
+
+
+def pose_graph_stage(run: AssetRun, capture: Capture, config: TrackConfig | None = None, *,
+                     host_run: AssetRun | None = None, config_hash: str | None = None) -> dict[str, Any]:
+    """PGO over the window predictions of ``host_run`` (default: ``run``) -> ``pgo/`` of ``run``."""
+    config = config or TrackConfig()
+    windows, _ = _read_host(host_run or run, capture)
+    pgo = optimise_pose_graph(windows, config.pose_graph)
+    with run.write_stage(PGO_STAGE, config_hash=config_hash) as group:
+        arrays = {"object_to_world": pgo.object_to_world, "window_starts": windows.window_starts,
+                  "window_residual_deg": pgo.window_residual_deg,
+                  "window_max_residual_deg": pgo.window_max_residual_deg, "window_outlier": pgo.window_outlier}
+        if pgo.unsupported is not None:
+            arrays["unsupported"] = pgo.unsupported
+        for name, value in arrays.items():
+            group.create_array(name, data=np.asarray(value))
+        group.attrs.update({"initial_error": pgo.initial_error, "final_error": pgo.final_error,
+                            "iterations": pgo.iterations, "seconds": pgo.seconds,
+                            "config": asdict(config.pose_graph)})
+    summary = {"pgo_outlier_windows": int(pgo.window_outlier.sum()), "pgo_seconds": pgo.seconds}
+    if capture.has_ground_truth:
+        err = trajectory_errors(pgo.object_to_world, _gt_poses(capture))
+        summary["pgo_rotation_err_deg_median"] = float(np.median(err["rotation_deg"]))
+        summary["pgo_translation_err_mm_median"] = float(1000 * np.median(err["translation_m"]))
+    run.set_metrics({f"track.{k}": v for k, v in summary.items()})
+    return summary
+
+
+def read_pose_graph(run: AssetRun) -> PoseGraphResult:
+    """The committed ``pgo/`` stage of a run as a PoseGraphResult."""
+    g = run.read_stage(PGO_STAGE)
+    a = dict(g.attrs)
+    return PoseGraphResult(g["object_to_world"][:], g["window_residual_deg"][:], g["window_max_residual_deg"][:],
+                           g["window_outlier"][:], a["initial_error"], a["final_error"], a["iterations"],
+                           a["seconds"], g["unsupported"][:] if "unsupported" in g else None)
+
+
+def icp_stage(run: AssetRun, capture: Capture, config: TrackConfig | None = None, *,
+              host_run: AssetRun | None = None, config_hash: str | None = None,
+              progress: bool = False) -> dict[str, Any]:
+    """ICP + fusion + TSDF from ``pgo/`` and the dense maps -> ``track/`` and ``export/`` of ``run``."""
+    config = config or TrackConfig()
+    cid = capture.capture_id
+    windows, dense = _read_host(host_run or run, capture)
+    outputs = run_icp_fusion(read_pose_graph(run), ImageColours(dense, capture), config, progress=progress)
+    # "gt_noise" only for stand-in predictions made in this very run; another run's host/ is HOST's
+    own = host_run is None or host_run.path == run.path
+    source_label = "gt_noise" if own and run.read_stage(HOST_STAGE).attrs.get("source") == "gt_noise" else "host"
     with run.write_stage(TRACK_STAGE, config_hash=config_hash) as group:
         write_track_group(group, outputs, windows)
-        group.attrs.update({"config": config.to_attrs(), "source": source_label, **source_attrs})
+        group.attrs.update({"config": config.to_attrs(), "source": source_label})
     with run.write_stage(EXPORT_STAGE, config_hash=config_hash) as group:
         _write_mesh(group.create_group("object_mesh"), outputs.mesh)
         ply = None

@@ -44,6 +44,7 @@ import numpy as np
 import zarr
 
 HOST_STAGE = "host"
+PGO_STAGE = "pgo"
 TRACK_STAGE = "track"
 EXPORT_STAGE = "export"
 ROTATION_CONVENTION = "R_{w->f} = R_f @ R_w.T (world frame, object_to_world rotations)"

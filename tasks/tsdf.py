@@ -63,6 +63,7 @@ def integrate_tsdf(source: ObservationSource, object_to_world: np.ndarray, confi
     maps = _undistort_maps(cams)
     intrinsics = [o3c.Tensor(cams.K[v], o3c.float64) for v in range(cams.n_views)]
     frames = np.arange(0, len(object_to_world), config.frame_stride) if frames is None else np.asarray(frames)
+    skipped = 0
     for f in frames:
         obs = source.frame(int(f))
         for v in range(cams.n_views):
@@ -73,11 +74,16 @@ def integrate_tsdf(source: ObservationSource, object_to_world: np.ndarray, confi
                 depth = cv2.remap(depth, maps[v][0], maps[v][1], cv2.INTER_NEAREST)
             image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth)))
             extrinsic = o3c.Tensor(cams.world_to_cam[v] @ object_to_world[f], o3c.float64)
-            blocks = grid.compute_unique_block_coordinates(
-                image, intrinsics[v], extrinsic, 1.0, config.depth_max_m, trunc_voxel_multiplier=config.trunc_voxels)
+            try:
+                blocks = grid.compute_unique_block_coordinates(
+                    image, intrinsics[v], extrinsic, 1.0, config.depth_max_m, trunc_voxel_multiplier=config.trunc_voxels)
+            except RuntimeError:  # open3d raises when no depth pixel lands in range (a few stray pixels)
+                skipped += 1
+                continue
             grid.integrate(blocks, image, intrinsics[v], extrinsic, 1.0, config.depth_max_m,
                            trunc_voxel_multiplier=config.trunc_voxels)
-    attrs = {"frames_integrated": int(len(frames)), "truncation_m": trunc, **config.to_attrs()}
+    attrs = {"frames_integrated": int(len(frames)), "views_without_blocks": skipped, "truncation_m": trunc,
+             **config.to_attrs()}
     try:
         mesh = grid.extract_triangle_mesh(weight_threshold=config.weight_threshold).to_legacy()
     except RuntimeError:  # open3d raises instead of returning an empty mesh when nothing passed

@@ -89,7 +89,8 @@ def test_canonical_cloud_surface_accuracy(tracked: dict) -> None:
 
 def test_stage_writes_track_export_and_ply(tracked: dict) -> None:
     run, track, summary = tracked["run"], tracked["track"], tracked["summary"]
-    assert run.stage_states == {"host": "succeeded", "track": "succeeded", "export": "succeeded"}
+    assert run.stage_states == {"host": "succeeded", "pgo": "succeeded", "track": "succeeded", "export": "succeeded"}
+    assert np.array_equal(run.read_stage("pgo")["object_to_world"][:], track["object_to_world_pgo"][:])
     for name in ("object_to_world_pgo", "object_to_world_icp"):
         assert track[name].shape == (150, 4, 4)
     assert track["icp_fitness"].shape == (150,) and track["flags"].shape == (150,)

@@ -1,0 +1,132 @@
+"""The factory's batch throughput: 1 vs 2 Ray workers, and what orchestration costs.
+
+Runs ``process_batch`` (real Prefect, a real local Ray, MLflow on SQLite) over the same tiny
+synthetic captures twice, in two fresh data roots: once with Ray limited to one CPU (HOPG jobs
+one after another) and once with two (two jobs at a time). HOST is replaced by its GT + noise
+stand-in (``--predictions gt-noise``) so the numbers measure the factory, not the tiny model.
+Orchestration overhead = flow wall time minus the sum of every stage's compute, for the
+one-worker run where nothing overlaps.
+
+    python benchmarks/batch.py            # 4 captures, appends to benchmarks/RESULTS.md
+    python benchmarks/batch.py --quick    # 2 captures, print only
+    python benchmarks/batch.py --captures 20 --steps 40 --workers 2 --success-only   # the success-rate batch
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+from results import append_results, markdown_table
+
+OBJECTS = ["box", "cylinder", "bottle", "mug", "torus", "blob", "tool"]
+TEXTURES = ["checker", "stripes", "noise", "plain"]
+
+
+def synthesize(root: Path, n: int, views: int, frames: int, size: int) -> list[str]:
+    """Varied captures: every object (symmetric, thin, with a hole), textures incl. plain, speeds."""
+    from storage.capture_store import CaptureStore
+    from tasks.synth.capture import SynthConfig, write_synthetic_capture
+
+    store = CaptureStore(root / "captures")
+    ids = []
+    for i in range(n):
+        obj, texture = OBJECTS[i % len(OBJECTS)], TEXTURES[(i // len(OBJECTS) + i) % len(TEXTURES)]
+        speed = (60.0, 150.0, 300.0)[i % 3]
+        cid = f"bench-{i:02d}-{obj}-{texture}"
+        write_synthetic_capture(store, SynthConfig(views=views, frames=frames, size=size, seed=500 + i, object=obj,
+                                                   texture=texture, hands=1 + i % 2, max_rotation_speed_deg=speed), cid)
+        ids.append(cid)
+    return ids
+
+
+def run_batch(home: Path, ids: list[str], workers: int, steps: int) -> dict:
+    """One process_batch in ``home`` with Ray limited to ``workers`` CPUs."""
+    os.environ["HOSTPG_HOME"] = str(home)
+    os.environ["HOSTPG_HOPG_CPUS_PER_JOB"] = "1"
+    import ray
+
+    from flows.runtime import configure, ray_init
+    from storage.settings import get_settings
+
+    settings = configure(get_settings())
+    if ray.is_initialized():
+        ray.shutdown()
+    ray_init(settings, num_cpus=workers)
+    from flows.process import process_batch
+
+    started = time.perf_counter()
+    summary = process_batch(ids, predictions="gt-noise", hopg_steps=steps, batch_name=f"bench-{workers}w")
+    summary["measured_wall_s"] = time.perf_counter() - started
+    ray.shutdown()
+    return summary
+
+
+def compute_seconds(summary: dict) -> float:
+    return sum(sum(r.get("stage_timings", {}).values()) for r in summary["results"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--captures", type=int, default=4)
+    parser.add_argument("--views", type=int, default=8)
+    parser.add_argument("--frames", type=int, default=8)
+    parser.add_argument("--size", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=10, help="HOPG steps per capture")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--success-only", action="store_true", help="report success rate and failures only")
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    if args.quick:
+        args.captures, args.steps = 2, 3
+    base = Path(tempfile.mkdtemp(prefix="hostpg-batch-bench-"))
+    template = base / "template"
+    ids = synthesize(template, args.captures, args.views, args.frames, args.size)
+    rows, results = [], {}
+    for workers in args.workers:
+        home = base / f"home-{workers}w"
+        shutil.copytree(template / "captures", home / "captures")
+        summary = run_batch(home, ids, workers, args.steps)
+        results[workers] = summary
+        wall, compute = summary["measured_wall_s"], compute_seconds(summary)
+        rows.append([str(workers), f"{wall:.0f}", f"{compute:.0f}", f"{60 * len(ids) / wall:.2f}",
+                     f"{summary['succeeded']}/{len(ids)}"])
+        print(f"{workers} worker(s): {wall:.0f} s wall, {compute:.0f} s stage compute", file=sys.stderr)
+    size = f"{args.captures} captures ({args.views} views x {args.frames} frames at {args.size} px), {args.steps} HOPG steps"
+    body = []
+    if not args.success_only:
+        body.append(markdown_table(["Ray workers", "wall (s)", "sum of stage compute (s)", "captures / min",
+                                    "succeeded"], rows))
+        if 1 in results:
+            one = results[1]
+            overhead = one["measured_wall_s"] - compute_seconds(one)
+            body.append(f"\nOrchestration overhead (1 worker, nothing overlaps): {overhead:.0f} s of "
+                        f"{one['measured_wall_s']:.0f} s wall ({overhead / one['measured_wall_s']:.0%}), "
+                        f"{overhead / len(ids):.1f} s per capture (Prefect task runs, Ray scheduling, MLflow, "
+                        "the manifest, and the Prefect/Ray start-up once per batch).")
+        if 1 in results and 2 in results:
+            body.append(f"\nSpeed-up of 2 workers over 1: {results[1]['measured_wall_s'] / results[2]['measured_wall_s']:.2f}x "
+                        "(2 cores: HOST + tracking of the next capture compete with the HOPG jobs).")
+    last = results[args.workers[-1]]
+    failures = Counter(reason.split(":")[0] + ": " + reason.split(":", 1)[1].strip()[:80]
+                       for reason in last["failed"].values())
+    body.append(f"\nSuccess rate ({args.workers[-1]} workers): {last['succeeded']}/{len(ids)} = "
+                f"{last['succeeded'] / len(ids):.1%} (the paper: 72/77 = 93.5%).")
+    for reason, count in failures.most_common():
+        body.append(f"- {count} x {reason}")
+    text = "\n".join(body)
+    print(f"\n{size}\n{text}")
+    if not args.quick:
+        append_results(f"Factory batch: {size}", text)
+    shutil.rmtree(base, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    main()

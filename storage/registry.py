@@ -1,0 +1,74 @@
+"""The HOST model registry (MLflow): which checkpoint the processing flows load.
+
+Processing flows ask for ``champion``: the model version the alias ``champion`` of the
+registered model ``host`` points to, downloaded once into HOSTPG_HOME/models/. An empty
+registry (a fresh install) falls back to the checkpoint shipped in the repository, so the
+factory works before any retraining. The retraining flow (issue 9) registers candidates and
+moves the alias.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from storage.settings import Settings
+
+log = logging.getLogger(__name__)
+REGISTERED_MODEL = "host"
+CHAMPION = "champion"
+CHECKPOINT_ARTIFACT = "model.pt"
+
+
+@dataclass(frozen=True)
+class ModelChoice:
+    """A checkpoint on local disk and the version string recorded with every run that used it."""
+
+    path: Path
+    version: str
+
+
+def file_version(path: Path) -> str:
+    """``file:<name>@<sha256 prefix>``: a changed file is a new version (so caches see it)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return f"file:{path.name}@{digest.hexdigest()[:12]}"
+
+
+def _client(settings: Settings):
+    from mlflow.tracking import MlflowClient
+
+    settings.home.mkdir(parents=True, exist_ok=True)
+    uri = settings.effective_mlflow_uri
+    return MlflowClient(tracking_uri=uri, registry_uri=uri)
+
+
+def champion(settings: Settings) -> ModelChoice | None:
+    """The registry's champion as a local checkpoint, or None when the registry has none."""
+    from mlflow.exceptions import MlflowException
+
+    client = _client(settings)
+    try:
+        version = client.get_model_version_by_alias(REGISTERED_MODEL, CHAMPION)
+    except MlflowException:
+        return None
+    local = settings.home / "models" / f"{REGISTERED_MODEL}-v{version.version}.pt"
+    if not local.is_file():
+        import mlflow.artifacts
+
+        tmp = local.parent / f".tmp-{local.name}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        fetched = Path(mlflow.artifacts.download_artifacts(artifact_uri=f"{version.source.rstrip('/')}/{CHECKPOINT_ARTIFACT}",
+                                                           dst_path=str(tmp), tracking_uri=settings.effective_mlflow_uri))
+        fetched.replace(local)
+        shutil.rmtree(tmp, ignore_errors=True)
+    return ModelChoice(local, f"registry:{REGISTERED_MODEL}/{version.version}")
+
+
+__all__ = ["ModelChoice", "champion", "file_version", "REGISTERED_MODEL", "CHAMPION"]
