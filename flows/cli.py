@@ -271,9 +271,10 @@ def run(
 ) -> None:
     """Process one capture: HOST -> PGO -> ICP -> HOPG -> export -> quality (a Prefect flow; re-runs skip finished stages)."""
     _settings()
-    from flows.process import process_capture
+    from flows.process import pipeline_config, process_capture
 
     try:
+        pipeline_config(profile, predictions, seed, hopg_steps)  # refuse bad options before starting Prefect
         result = process_capture(capture_id, model=model, profile=profile, predictions=predictions, seed=seed,
                                  hopg_steps=hopg_steps)
     except ValueError as exc:
@@ -294,10 +295,11 @@ def batch(
 ) -> None:
     """Process many captures: HOST + tracking per capture, HOPG jobs in parallel on Ray; failures are recorded, never fatal."""
     _settings()
-    from flows.process import process_batch
+    from flows.process import pipeline_config, process_batch
 
     ids: list[str] | str = "pending" if capture_ids == ["pending"] else capture_ids
     try:
+        pipeline_config(profile, predictions, 0, hopg_steps)  # refuse bad options before starting Prefect
         summary = process_batch(ids, model=model, profile=profile, predictions=predictions, hopg_steps=hopg_steps,
                                 batch_name=name)
     except ValueError as exc:

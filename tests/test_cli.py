@@ -13,7 +13,8 @@ from flows.cli import app
 from conftest import make_landing
 
 runner = CliRunner()
-COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval", "hopg"]
+COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval", "hopg",
+            "run", "batch", "watch"]
 
 
 def test_console_script_help_lists_every_command() -> None:
@@ -100,3 +101,12 @@ def test_track_from_gt_noise_writes_a_run_and_reports_errors(home: Path) -> None
     assert "│ source" in again.output and "host" in again.output
     unknown = runner.invoke(app, ["track", "nope", "--from-gt-noise"])
     assert unknown.exit_code == 1 and "nope" in unknown.output
+
+
+def test_run_batch_and_watch_refuse_bad_options(home: Path, tmp_path: Path) -> None:
+    bad_profile = runner.invoke(app, ["run", "cap", "--profile", "fast"])
+    assert bad_profile.exit_code == 1 and "unknown HOPG profile 'fast'" in bad_profile.output
+    bad_source = runner.invoke(app, ["batch", "a", "b", "--predictions", "oracle"])
+    assert bad_source.exit_code == 1 and "predictions must be 'host' or 'gt-noise'" in bad_source.output
+    missing = runner.invoke(app, ["watch", str(tmp_path / "nowhere"), "--once"])
+    assert missing.exit_code == 1 and "nowhere does not exist" in missing.output

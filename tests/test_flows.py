@@ -171,3 +171,26 @@ def test_a_killed_hopg_worker_is_retried_and_the_job_resumes(factory) -> None:
     hopg = AssetStore(factory.assets_dir).open_run("cap-kill", result["run_id"], mode="r").read_stage("hopg")
     assert hopg.attrs["resumed_from_step"] >= 1  # the retry picked up the dead worker's checkpoint
     assert json.loads(json.dumps(hopg.attrs["metrics"]))["steps"] == 6
+
+
+def test_watch_landing_ingests_complete_folders_once(factory, tmp_path: Path) -> None:
+    from conftest import make_landing
+    from flows.landing import READY_MARKER, watch_landing
+    from storage.capture_store import CaptureStore
+
+    landing = tmp_path / "landing"
+    ready, _, _ = make_landing(landing / "rig-ready", n_views=4, n_frames=4)  # the writer puts READY last
+    assert (ready / READY_MARKER).is_file()
+    quiet, _, _ = make_landing(landing / "rig-quiet", n_views=4, n_frames=4)
+    (quiet / READY_MARKER).unlink()  # no marker: must stay unchanged for one scan first
+    broken, _, _ = make_landing(landing / "rig-broken", n_views=4, n_frames=4)
+    (broken / "calibration.json").unlink()
+
+    first = watch_landing(str(landing), stable_s=0.0, process=False)
+    assert first["ingested"] == ["rig-ready"]
+    assert "no calibration found" in first["failed"]["rig-broken"]
+    second = watch_landing(str(landing), stable_s=0.0, process=False)  # rig-quiet unchanged since the last scan
+    assert second["ingested"] == ["rig-quiet"] and second["failed"] == {}
+    third = watch_landing(str(landing), stable_s=0.0, process=False)
+    assert third == {"ingested": [], "failed": {}, "processed": {}}
+    assert {"rig-ready", "rig-quiet"} <= set(CaptureStore(factory.captures_dir).list())
