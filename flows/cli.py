@@ -515,56 +515,74 @@ def demo(
     size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 96,
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
     hopg_steps: Annotated[int, typer.Option(help="HOPG steps (the cpu profile has 150; fewer keep the demo short).")] = 60,
-    predictions: Annotated[str, typer.Option(help=_PREDICTIONS_HELP)] = "host",
+    predictions: Annotated[str, typer.Option(help="What the pipeline tracks from: gt-noise (default: GT + noise as "
+                                             "HOST's outputs) | host (the HOST model's own outputs).")] = "gt-noise",
 ) -> None:
-    """Synthesize a 21-camera capture (with ground truth) as a landing folder, ingest it as a user
-    would, run the whole pipeline on it (process_capture with the shipped model) and print a summary."""
+    """Synthesize a 21-camera capture with ground truth as a landing folder, ingest it as a user
+    would, score HOST on it, then run the whole pipeline (process_capture) and print a summary."""
     import shutil
     import time
 
     import numpy as np
 
+    from storage.asset_store import AssetStore
     from storage.capture_store import CaptureStore
     from storage.manifest import Manifest
+    from tasks.host_evaluation import LABELS, score_host_outputs
+    from tasks.host_inference import infer_capture
     from tasks.ingest import ingest_capture
     from tasks.synth.capture import SynthConfig, write_synthetic_capture
+    from tasks.tracking_types import HOST_STAGE
 
     settings = _settings()
     store = CaptureStore(settings.captures_dir)
     landing = settings.landing_dir / "demo"
     shutil.rmtree(landing, ignore_errors=True)
     started = time.perf_counter()
-    typer.echo(f"1/3 synthesizing {views} cameras x {frames} frames at {size}x{size} (seed {seed}) "
+    typer.echo(f"1/4 synthesizing {views} cameras x {frames} frames at {size}x{size} (seed {seed}) "
                f"-> capture demo-synthetic (with ground truth) + landing folder {landing}")
     truth = write_synthetic_capture(store, SynthConfig(views=views, frames=frames, size=size, seed=seed),
                                     "demo-synthetic", landing=landing, overwrite=True,
                                     progress=sys.stderr.isatty())
     typer.echo(f"    {truth.attrs['object_name']} ({truth.attrs['object_texture']}) held by two hands, "
                f"{time.perf_counter() - started:.1f} s")
-    typer.echo("2/3 ingesting the landing folder as a user's capture would be -> capture demo")
+    typer.echo("2/4 ingesting the landing folder as a user's capture would be -> capture demo")
     summary = ingest_capture(landing, store, Manifest(settings.manifest_dir), capture_id="demo",
                              overwrite=True, progress=sys.stderr.isatty())
     a = store.open("demo").chunk(0, summary.n_frames).astype(np.float64)
     b = truth.chunk(0, summary.n_frames).astype(np.float64)
     psnr = 10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12))
     typer.echo(f"    {summary.n_views} views x {summary.n_frames} frames; video round trip PSNR {psnr:.1f} dB")
-    typer.echo(f"3/3 process_capture demo-synthetic (the same frames plus ground truth): HOST "
-               f"({'shipped/champion model' if predictions == 'host' else 'GT + noise stand-in'}) -> PGO -> ICP "
-               f"-> HOPG ({hopg_steps} steps, on Ray) -> export -> quality")
-    from flows.process import process_capture
+    typer.echo("3/4 HOST (the shipped tiny model) over the ingested capture, scored against the ground truth")
+    t0 = time.perf_counter()
+    assets = AssetStore(settings.assets_dir)
+    host = infer_capture("demo", assets, store, device=settings.torch_device, progress=sys.stderr.isatty())
+    scores = score_host_outputs(assets.open_run("demo", host["run_id"], mode="r").read_stage(HOST_STAGE), truth)
+    typer.echo(f"    {host['windows']} windows in {time.perf_counter() - t0:.1f} s")
+    for key, value in scores.values.items():
+        typer.echo(f"    {LABELS[key]:<40} {value:8.3f}")
+    if predictions == "gt-noise":
+        typer.echo("    (this CPU-trained model does not find the object yet, see models/host/shipped/MODEL_CARD.md, "
+                   "so the pipeline below tracks from ground truth + noise in HOST's layout: --predictions host "
+                   "runs it on the model's own outputs)")
+    typer.echo(f"4/4 process_capture demo-synthetic: {'HOST' if predictions == 'host' else 'GT + noise stand-in'} "
+               f"-> PGO -> ICP -> HOPG ({hopg_steps} steps, a Ray job) -> export -> quality")
+    from flows.process import pipeline_config, process_capture
 
+    try:
+        pipeline_config("cpu", predictions, 0, hopg_steps)
+    except ValueError as exc:
+        _fail(str(exc))
     result = process_capture("demo-synthetic", model="champion", predictions=predictions, hopg_steps=hopg_steps)
     _print_capture_result(result)
-    metrics = result.get("metrics", {})
-    shown = [(k, v) for k, v in sorted(metrics.items()) if k.startswith(("quality.", "track.icp_rotation",
-                                                                         "track.icp_translation"))]
-    for key, value in shown:
-        typer.echo(f"    {key:<48} {value:10.3f}")
+    for key, value in sorted(result.get("metrics", {}).items()):
+        if key.startswith("quality."):
+            typer.echo(f"    {key:<48} {value:10.3f}")
     typer.echo(f"done in {time.perf_counter() - started:.1f} s: "
                + ("succeeded" if result["success"] else f"failed ({result['failure_reason']})"))
-    typer.echo(f"next: `hostpg ls`, `hostpg info demo-synthetic`; MLflow: `.venv/bin/mlflow ui --backend-store-uri "
-               f"{settings.effective_mlflow_uri}`; Prefect: `PREFECT_HOME={settings.home / 'prefect'} "
-               ".venv/bin/prefect server start` (the flow runs are in its database)")
+    typer.echo(f"next: `hostpg ls`; MLflow: `.venv/bin/mlflow ui --backend-store-uri {settings.effective_mlflow_uri}`; "
+               f"Prefect: `PREFECT_HOME={settings.home / 'prefect'} .venv/bin/prefect server start`; "
+               "the whole journey: README.md")
 
 
 if __name__ == "__main__":

@@ -22,9 +22,9 @@ log = logging.getLogger(__name__)
 PID_FILE = "hopg-worker.pid"  # in the run's files dir: which process runs the job (ops, fault tests)
 
 
-def _hopg_job(job_state: dict[str, Any], config_state: dict[str, Any], settings_state: dict[str, Any],
-              threads: int) -> dict[str, Any]:
-    """Body of the remote task: rebuild the job from plain data, run the hopg stage in this process."""
+def _hopg_job(job_state: dict[str, Any], config, settings_state: dict[str, Any], threads: int) -> dict[str, Any]:
+    """Body of the remote task: rebuild the job (config: a PipelineConfig, pickled by Ray between
+    our own processes), run the hopg stage in this worker process."""
     import torch
 
     from flows.pipeline import CaptureJob, hopg_work, input_errors, run_stage
@@ -36,7 +36,7 @@ def _hopg_job(job_state: dict[str, Any], config_state: dict[str, Any], settings_
     settings = Settings(**settings_state)
     job = CaptureJob(job_state["capture_id"], job_state["run_id"],
                      ModelChoice(job_state["model_path"], job_state["model_version"]),
-                     config_from_state(config_state), job_state["keys"], settings)
+                     config, job_state["keys"], settings)
     _, run = job.open()
     pid = files_dir(run) / PID_FILE
     pid.parent.mkdir(parents=True, exist_ok=True)
@@ -45,34 +45,6 @@ def _hopg_job(job_state: dict[str, Any], config_state: dict[str, Any], settings_
         return run_stage(job, "hopg", hopg_work(job), input_errors())
     finally:
         pid.unlink(missing_ok=True)
-
-
-def config_to_state(config) -> dict[str, Any]:
-    from dataclasses import asdict
-
-    return asdict(config)
-
-
-def config_from_state(state: dict[str, Any]):
-    """PipelineConfig from its asdict form (nested dataclasses rebuilt)."""
-    from flows.pipeline import PipelineConfig
-    from tasks.gt_predictions import NoiseModel
-    from tasks.host_inference import InferenceConfig
-    from tasks.icp import IcpConfig
-    from tasks.pose_graph import PoseGraphConfig
-    from tasks.track import TrackConfig
-    from tasks.tsdf import TsdfConfig
-
-    s = dict(state)
-    inference = dict(s.pop("inference"))
-    if inference.get("views") is not None:
-        inference["views"] = tuple(inference["views"])
-    track = dict(s.pop("track"))
-    return PipelineConfig(
-        inference=InferenceConfig(**inference), noise=NoiseModel(**s.pop("noise")),
-        track=TrackConfig(pose_graph=PoseGraphConfig(**track.pop("pose_graph")), icp=IcpConfig(**track.pop("icp")),
-                          tsdf=TsdfConfig(**track.pop("tsdf")), **track),
-        **s)
 
 
 @dataclass
@@ -88,7 +60,8 @@ class JobOutcome:
 class HopgPool:
     """Submits HOPG jobs to Ray and collects them as they finish, enforcing the time limit."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, jobs: int | None = None) -> None:
+        """jobs: how many jobs will be submitted, when known; one job on a local Ray gets all its CPUs."""
         from flows.runtime import ray_init
 
         self.settings = settings
@@ -100,8 +73,11 @@ class HopgPool:
             options.update(num_gpus=1, num_cpus=1, max_calls=1)
             self.threads = 1
         else:
-            options.update(num_cpus=settings.hopg_cpus_per_job)
-            self.threads = settings.hopg_cpus_per_job
+            cpus = settings.hopg_cpus_per_job
+            if jobs == 1 and not settings.ray_address:  # nothing to share the machine with
+                cpus = max(cpus, int(self.ray.cluster_resources().get("CPU", 1)))
+            options.update(num_cpus=cpus)
+            self.threads = cpus
         self.device = "cuda" if use_gpu else "cpu"
         self._remote = self.ray.remote(**options)(_hopg_job)
         self._pending: dict[Any, tuple[str, float]] = {}
@@ -109,7 +85,7 @@ class HopgPool:
     def submit(self, job, config) -> None:
         settings_state = self.settings.model_dump(mode="json")
         settings_state["device"] = self.device
-        ref = self._remote.remote(job.to_dict(), config_to_state(config), settings_state, self.threads)
+        ref = self._remote.remote(job.to_dict(), config, settings_state, self.threads)
         self._pending[ref] = (job.capture_id, time.perf_counter())
 
     def __len__(self) -> int:
@@ -149,4 +125,4 @@ class HopgPool:
                                       now - started)
 
 
-__all__ = ["HopgPool", "JobOutcome", "PID_FILE", "config_to_state", "config_from_state"]
+__all__ = ["HopgPool", "JobOutcome", "PID_FILE"]

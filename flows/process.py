@@ -148,7 +148,7 @@ def run_captures(capture_ids: list[str], config: PipelineConfig, model: str, set
                  tracker: BatchTracker) -> list[dict[str, Any]]:
     """The batch engine: fronts on a thread pool, HOPG jobs on Ray, backs in this thread."""
     logger = get_run_logger()
-    pool = HopgPool(settings)
+    pool = HopgPool(settings, jobs=len(capture_ids))
     results: dict[str, dict[str, Any]] = {}
     states: dict[str, dict[str, Any]] = {}
     tracker.start(capture_ids)

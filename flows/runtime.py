@@ -8,6 +8,7 @@ demand, MLflow on HOSTPG_HOME/mlflow.db. Scale-out: the same code with URLs in s
 
 from __future__ import annotations
 
+import logging
 import os
 from typing import Any
 
@@ -26,6 +27,9 @@ def configure(settings: Settings | None = None) -> Settings:
     if settings.prefect_api_url:
         os.environ["PREFECT_API_URL"] = settings.prefect_api_url
     os.environ["HOSTPG_HOME"] = str(settings.home)  # Ray workers and subprocesses see the same root
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")  # no "Creating initial MLflow database tables"
+    for name in ("mlflow", "alembic"):
+        logging.getLogger(name).setLevel(max(logging.WARNING, logging.getLevelName(settings.log_level)))
     return settings
 
 
@@ -38,10 +42,11 @@ def ray_init(settings: Settings, num_cpus: int | None = None) -> Any:
     env = {"env_vars": {"HOSTPG_HOME": str(settings.home), "HOSTPG_DEVICE": settings.device,
                         "HOSTPG_LOG_LEVEL": settings.log_level}}
     if settings.ray_address:
-        ray.init(address=settings.ray_address, runtime_env=env, log_to_driver=False)
+        ray.init(address=settings.ray_address, runtime_env=env, log_to_driver=False,
+                 logging_level=settings.log_level)
     else:
         ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=env, log_to_driver=False,
-                 _temp_dir=str(_ray_temp_dir(settings)))
+                 logging_level=settings.log_level, _temp_dir=str(_ray_temp_dir(settings)))
     return ray
 
 

@@ -19,6 +19,10 @@ import open3d.core as o3c
 
 from tasks.tracking_types import DepthCameras, ObjectMesh, ObservationSource
 
+# The tensor memory manager prints its allocation table at exit when verbosity is Info or more
+# (dozens of lines after every run that touched a VoxelBlockGrid); errors still show.
+o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+
 
 @dataclass(frozen=True)
 class TsdfConfig:

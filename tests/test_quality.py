@@ -173,7 +173,7 @@ FAILURES = [  # (case, make_run kwargs, failing check, message pattern)
 @pytest.mark.parametrize("case,kwargs,check,pattern", FAILURES, ids=[f[0] for f in FAILURES])
 def test_each_check_fails_alone_with_its_values(captures, case, kwargs, check, pattern) -> None:
     root, gt, _ = captures
-    report = assess_run(make_run(root, gt, **kwargs), gt, QualityThresholds())
+    report = assess_run(make_run(root, gt, **kwargs), gt, QualityThresholds(min_albedo_psnr_db=15.0))
     assert not report.success
     assert set(failing(report)) == {check}, failing(report)
     assert re.fullmatch(pattern, report.reason), report.reason
