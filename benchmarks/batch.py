@@ -9,13 +9,14 @@ one-worker run where nothing overlaps.
 
     python benchmarks/batch.py            # 4 captures, appends to benchmarks/RESULTS.md
     python benchmarks/batch.py --quick    # 2 captures, print only
-    python benchmarks/batch.py --captures 20 --steps 40 --workers 2 --success-only   # the success-rate batch
+    python benchmarks/batch.py --captures 20 --views 12 --frames 16 --size 96 --steps 0 --workers 2 --success-only
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -62,10 +63,16 @@ def run_batch(home: Path, ids: list[str], workers: int, steps: int) -> dict:
     from flows.process import process_batch
 
     started = time.perf_counter()
-    summary = process_batch(ids, predictions="gt-noise", hopg_steps=steps, batch_name=f"bench-{workers}w")
+    summary = process_batch(ids, predictions="gt-noise", hopg_steps=steps or None, batch_name=f"bench-{workers}w")
     summary["measured_wall_s"] = time.perf_counter() - started
     ray.shutdown()
     return summary
+
+
+def failure_kind(reason: str) -> str:
+    """The failing stage or check without its numbers, so alike failures are counted together."""
+    head = reason.split(":", 1)[0] if ":" in reason else reason
+    return re.sub(r"[-+]?\d+(\.\d+)?", "#", head)[:100]
 
 
 def compute_seconds(summary: dict) -> float:
@@ -78,7 +85,7 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=8)
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=10, help="HOPG steps per capture")
+    parser.add_argument("--steps", type=int, default=10, help="HOPG steps per capture (0 = the cpu profile's 150)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--success-only", action="store_true", help="report success rate and failures only")
     parser.add_argument("--quick", action="store_true")
@@ -98,7 +105,8 @@ def main() -> None:
         rows.append([str(workers), f"{wall:.0f}", f"{compute:.0f}", f"{60 * len(ids) / wall:.2f}",
                      f"{summary['succeeded']}/{len(ids)}"])
         print(f"{workers} worker(s): {wall:.0f} s wall, {compute:.0f} s stage compute", file=sys.stderr)
-    size = f"{args.captures} captures ({args.views} views x {args.frames} frames at {args.size} px), {args.steps} HOPG steps"
+    steps = f"{args.steps} HOPG steps" if args.steps else "the cpu profile (150 HOPG steps)"
+    size = f"{args.captures} captures ({args.views} views x {args.frames} frames at {args.size} px), {steps}"
     body = []
     if not args.success_only:
         body.append(markdown_table(["Ray workers", "wall (s)", "sum of stage compute (s)", "captures / min",
@@ -114,12 +122,13 @@ def main() -> None:
             body.append(f"\nSpeed-up of 2 workers over 1: {results[1]['measured_wall_s'] / results[2]['measured_wall_s']:.2f}x "
                         "(2 cores: HOST + tracking of the next capture compete with the HOPG jobs).")
     last = results[args.workers[-1]]
-    failures = Counter(reason.split(":")[0] + ": " + reason.split(":", 1)[1].strip()[:80]
-                       for reason in last["failed"].values())
+    failures = Counter(failure_kind(reason) for reason in last["failed"].values())
     body.append(f"\nSuccess rate ({args.workers[-1]} workers): {last['succeeded']}/{len(ids)} = "
                 f"{last['succeeded'] / len(ids):.1%} (the paper: 72/77 = 93.5%).")
-    for reason, count in failures.most_common():
-        body.append(f"- {count} x {reason}")
+    for kind, count in failures.most_common():
+        body.append(f"- {count} x {kind}")
+    for cid, reason in sorted(last["failed"].items()):
+        body.append(f"  - {cid}: {reason[:160]}")
     text = "\n".join(body)
     print(f"\n{size}\n{text}")
     if not args.quick:
