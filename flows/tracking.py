@@ -31,6 +31,7 @@ class BatchTracker:
         self.children: dict[str, str] = {}
         self.finished = 0
         self.succeeded = 0
+        self.record = None  # storage.batches.BatchRecord, for batches (dashboards read it)
 
     # ---- lifecycle ------------------------------------------------------------------------------
     def __enter__(self) -> "BatchTracker":
@@ -48,6 +49,7 @@ class BatchTracker:
                 self.client.log_param(self.parent_id, key, str(value))
         return self
 
+
     def __exit__(self, exc_type, exc, tb) -> None:
         status = "FAILED" if exc_type is not None else "FINISHED"
         for run_id in self.children.values():  # a capture left open by a crash of the flow itself
@@ -55,6 +57,8 @@ class BatchTracker:
                 self.client.set_terminated(run_id, "KILLED")
         if self.parent_id:
             self.client.set_terminated(self.parent_id, status)
+        if self.record is not None:
+            self.record.close("failed" if exc_type is not None else "finished")
 
     def _tags(self, extra: dict[str, Any]) -> dict[str, str]:
         tags = {"hostpg.batch": self.name, **{f"hostpg.{k}": str(v) for k, v in extra.items()}}
@@ -65,7 +69,11 @@ class BatchTracker:
     # ---- captures -------------------------------------------------------------------------------
     def start(self, capture_ids: list[str]) -> None:
         if self.parent_id:
+            from storage.batches import BatchRecord
+
             self.client.log_metric(self.parent_id, "captures", len(capture_ids))
+            self.record = BatchRecord.create(self.settings.batches_dir, self.name, capture_ids, self.params,
+                                             self.prefect_flow_run, self.parent_id, self.experiment_id)
 
     def capture_started(self, capture_id: str, state: dict[str, Any]) -> str:
         """The capture's run (nested under the batch): params model version and stage keys."""
@@ -82,6 +90,8 @@ class BatchTracker:
                   "config_hash": (state.get("keys") or {}).get("quality", "")}
         for key, value in params.items():
             self.client.log_param(run_id, key, value)
+        if self.record is not None:
+            self.record.capture_started(capture_id, state.get("run_id"), run_id)
         return run_id
 
     def capture_finished(self, result: dict[str, Any]) -> None:
@@ -102,6 +112,9 @@ class BatchTracker:
         if self.parent_id:
             self.client.log_metric(self.parent_id, "success_rate", self.succeeded / self.finished, step=self.finished)
             self.client.log_metric(self.parent_id, "finished", self.finished, step=self.finished)
+        if self.record is not None:
+            self.record.capture_finished(cid, result.get("run_id"), bool(result["success"]),
+                                         result.get("failure_reason"), run_id)
 
     def _log_files(self, run_id: str, result: dict[str, Any]) -> None:
         """Thumbnails and the capture's summary as artifacts (small files only)."""

@@ -159,6 +159,10 @@ class Settings(BaseSettings):
         return self.home / "manifest"
 
     @property
+    def batches_dir(self) -> Path:
+        return self.home / "batches"
+
+    @property
     def landing_dir(self) -> Path:
         return self.home / "landing"
 

@@ -126,6 +126,13 @@ def test_batch_with_a_bad_capture_then_rerun_skips(factory) -> None:
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
     assert sorted(r.data.tags["hostpg.capture_id"] for r in children) == sorted(ids)
     assert next(r for r in children if r.data.tags["hostpg.capture_id"] == "cap-bad").info.status == "FAILED"
+    from storage.batches import read_batch
+
+    record = read_batch(factory.batches_dir, "batch-1")  # what the dashboard reads
+    assert record["state"] == "finished" and record["captures"] == ids and record["mlflow_run_id"] == parent.info.run_id
+    assert record["finished"]["cap-bad"]["success"] is False and record["finished"]["cap-bad"]["failure_reason"] == reason
+    assert [t["finished"] for t in record["timeline"]] == [1, 2, 3]
+    assert record["timeline"][-1]["success_rate"] == pytest.approx(2 / 3)
 
     again = process_batch(ids, predictions="gt-noise", hopg_steps=HOPG_STEPS, batch_name="batch-2")
     assert again["succeeded"] == 2 and set(again["failed"]) == {"cap-bad"}
