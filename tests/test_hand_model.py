@@ -40,20 +40,15 @@ def _subtree(j: int) -> list[int]:
     return out
 
 
-def test_template_generation_is_fast_and_deterministic():
-    times, builds = [], []
-    for _ in range(2):  # uncached builds; best of two is robust to a busy machine
-        t0 = time.perf_counter()
-        builds.append(procedural_right_hand.__wrapped__())
-        times.append(time.perf_counter() - t0)
-    a, b = builds
-    assert min(times) < 1.0
+def test_template_generation_is_deterministic_and_cached():
+    # speed is measured in benchmarks, not here; this checks the result and that builds are shared
+    a, b = procedural_right_hand.__wrapped__(), procedural_right_hand.__wrapped__()  # uncached builds
     np.testing.assert_array_equal(a.v_template, b.v_template)
     np.testing.assert_array_equal(a.faces, b.faces)
     hand_model("right")
-    t0 = time.perf_counter()
+    hits = procedural_right_hand.cache_info().hits
     hand_model("right")
-    assert time.perf_counter() - t0 < 0.1  # cached template, only tensor conversion
+    assert procedural_right_hand.cache_info().hits == hits + 1  # the second model reuses the template
 
 
 def test_template_stats(right: HandModel):

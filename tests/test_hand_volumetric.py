@@ -91,18 +91,21 @@ def test_inverted_tets_are_reported_by_count(proxy):
         assert_not_inverted(mirrored, tt, "mirrored proxy")
 
 
-def test_proxy_cache_in_process_and_on_disk(hand, proxy, tmp_path: Path):
-    t0 = time.perf_counter()
+def test_proxy_cache_in_process_and_on_disk(hand, proxy, tmp_path: Path, monkeypatch):
+    import pytetwild
+
+    def no_tetwild(*args, **kwargs):
+        raise AssertionError("fTetWild ran although the proxy was cached")
+
     again = canonical_tet_proxy(hand, np.array([-0.0] * 10), cache_dir=tmp_path)  # -0.0 is the same shape
-    assert again is proxy and time.perf_counter() - t0 < 1.0
+    assert again is proxy
     files = list(tmp_path.glob("tetproxy_right_*.npz"))
     assert len(files) == 1
     with np.load(files[0], allow_pickle=False) as z:  # plain arrays only
         assert z["tets"].dtype == np.int64
     clear_proxy_cache()
-    t0 = time.perf_counter()
+    monkeypatch.setattr(pytetwild, "tetrahedralize", no_tetwild)  # the disk cache must suffice
     loaded = canonical_tet_proxy(hand, None, cache_dir=tmp_path)
-    assert time.perf_counter() - t0 < 2.0  # no fTetWild run
     assert loaded is not proxy
     for name in ("tet_vertices", "tets", "embed_index", "embed_weights", "rest_surface"):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(proxy, name))
