@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# System libraries the Python wheels need but do not ship: open3d loads libusb, libGL and libEGL.
+# System libraries the Python wheels need but do not ship: open3d loads libusb, libGL and libEGL;
+# the dashboard tests drive Debian's chromium (/usr/bin/chromium) through playwright.
 # Installs them with apt-get when run as root (or with sudo); otherwise says what to install.
 set -euo pipefail
 
@@ -8,10 +9,11 @@ for lib in libusb-1.0.so.0:libusb-1.0-0 libGL.so.1:libgl1 libEGL.so.1:libegl1; d
   so=${lib%%:*}; pkg=${lib##*:}
   ldconfig -p 2>/dev/null | grep -q "$so" || missing+=("$pkg")
 done
+[ -x /usr/bin/chromium ] || missing+=(chromium)
 [ ${#missing[@]} -eq 0 ] && exit 0
 
 if ! command -v apt-get >/dev/null 2>&1; then
-  echo "hostpg: missing system libraries for open3d: ${missing[*]} (install them with your package manager)" >&2
+  echo "hostpg: missing system packages (open3d's libraries, chromium for the dashboard tests): ${missing[*]} (install them with your package manager)" >&2
   exit 1
 fi
 SUDO=""

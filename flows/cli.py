@@ -348,6 +348,31 @@ def watch(
 
 
 @app.command()
+def dashboard(
+    host: Annotated[str, typer.Option(help="Interface to listen on (loopback by default; there is no login).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port.")] = 8765,
+) -> None:
+    """Serve the read-only operators' dashboard: batches, sequences, stages, reasons, metrics, thumbnails."""
+    from flows.dashboard import serve
+
+    serve(_settings(), host, port)
+
+
+@app.command()
+def report(
+    batch: Annotated[str, typer.Argument(help="Batch name (see the dashboard's batch list).")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="HTML file to write.")] = Path("report.html"),
+) -> None:
+    """Write one batch's dashboard page as a single self-contained HTML file to share."""
+    from flows.dashboard import NotFound, write_report
+
+    try:
+        typer.echo(write_report(_settings(), batch, out))
+    except NotFound as exc:
+        _fail(str(exc))
+
+
+@app.command()
 def train(
     preset: Annotated[str, typer.Option("--config", help="HOST preset (tiny | paper).")] = "tiny",
     seeds: Annotated[str, typer.Option(help="Training capture seeds, e.g. 1000-1039 (synthesised if missing).")] = "1000-1039",
@@ -514,6 +539,7 @@ def demo(
     frames: Annotated[int, typer.Option(help="Frames to render.")] = 12,
     size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 96,
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
+    hands: Annotated[int, typer.Option(help="Hands holding the object: 0, 1 or 2.")] = 2,
     hopg_steps: Annotated[int, typer.Option(help="HOPG steps (the cpu profile has 150; fewer keep the demo short).")] = 60,
     predictions: Annotated[str, typer.Option(help="What the pipeline tracks from: gt-noise (default: GT + noise as "
                                              "HOST's outputs) | host (the HOST model's own outputs).")] = "gt-noise",
@@ -541,10 +567,11 @@ def demo(
     started = time.perf_counter()
     typer.echo(f"1/4 synthesizing {views} cameras x {frames} frames at {size}x{size} (seed {seed}) "
                f"-> capture demo-synthetic (with ground truth) + landing folder {landing}")
-    truth = write_synthetic_capture(store, SynthConfig(views=views, frames=frames, size=size, seed=seed),
+    truth = write_synthetic_capture(store, SynthConfig(views=views, frames=frames, size=size, seed=seed, hands=hands),
                                     "demo-synthetic", landing=landing, overwrite=True,
                                     progress=sys.stderr.isatty())
-    typer.echo(f"    {truth.attrs['object_name']} ({truth.attrs['object_texture']}) held by two hands, "
+    held = {0: "no hands", 1: "one hand", 2: "two hands"}.get(hands, f"{hands} hands")
+    typer.echo(f"    {truth.attrs['object_name']} ({truth.attrs['object_texture']}) held by {held}, "
                f"{time.perf_counter() - started:.1f} s")
     typer.echo("2/4 ingesting the landing folder as a user's capture would be -> capture demo")
     summary = ingest_capture(landing, store, Manifest(settings.manifest_dir), capture_id="demo",

@@ -14,7 +14,7 @@ from conftest import make_landing
 
 runner = CliRunner()
 COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval", "hopg",
-            "run", "batch", "watch"]
+            "run", "batch", "watch", "dashboard", "report"]
 
 
 def test_console_script_help_lists_every_command() -> None:
@@ -110,3 +110,8 @@ def test_run_batch_and_watch_refuse_bad_options(home: Path, tmp_path: Path) -> N
     assert bad_source.exit_code == 1 and "predictions must be 'host' or 'gt-noise'" in bad_source.output
     missing = runner.invoke(app, ["watch", str(tmp_path / "nowhere"), "--once"])
     assert missing.exit_code == 1 and "nowhere does not exist" in missing.output
+
+
+def test_report_of_an_unknown_batch_names_it(home: Path) -> None:
+    result = runner.invoke(app, ["report", "no-such-batch", "-o", str(home / "r.html")])
+    assert result.exit_code == 1 and "no-such-batch" in result.output

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +62,11 @@ def test_shipped_model_segments_and_measures_depth_better_than_trivial_answers(s
 
 def test_demo_runs_the_shipped_model_end_to_end(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setenv("HOSTPG_HOME", str(tmp_path))
-    result = CliRunner().invoke(app, ["demo", "--views", "4", "--frames", "6", "--size", "64"])
+    result = CliRunner().invoke(app, ["demo", "--views", "6", "--frames", "6", "--size", "64", "--hands", "1",
+                                         "--hopg-steps", "2"])
     assert result.exit_code == 0, result.output
-    assert "3/3 HOST" in result.output and "depth AbsRel" in result.output
+    assert "3/4 HOST" in result.output and "depth AbsRel" in result.output
+    assert "4/4 process_capture demo-synthetic" in result.output
+    for stage in ("host_inference", "pose_graph", "icp", "hopg", "export", "quality"):
+        assert re.search(rf"{stage}\s+.\s+succeeded", result.output), (stage, result.output)
+    assert "quality.heldout_psnr_db" in result.output and "done in" in result.output
