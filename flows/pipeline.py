@@ -277,15 +277,9 @@ def input_errors() -> tuple[type[BaseException], ...]:
 
     from storage.capture_store import CaptureError
     from storage.chunk_io import ChunkError
+    from tasks.export import ExportError
 
-    errors: list[type[BaseException]] = [HopgInputError, InferenceError, TrackingInputError, CaptureError, ChunkError]
-    try:
-        from tasks.export import ExportError
-
-        errors.append(ExportError)
-    except ImportError:  # pragma: no cover - the export module is always there in a full checkout
-        pass
-    return tuple(errors)
+    return (HopgInputError, InferenceError, TrackingInputError, CaptureError, ChunkError, ExportError)
 
 
 def finish(job: CaptureJob, success: bool, reason: str | None) -> dict[str, Any]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import shutil
+from functools import lru_cache
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,14 @@ class ModelChoice:
 
 def file_version(path: Path) -> str:
     """``file:<name>@<sha256 prefix>``: a changed file is a new version (so caches see it)."""
+    st = Path(path).stat()
+    return _file_version(str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+
+
+@lru_cache(maxsize=16)
+def _file_version(path: str, mtime_ns: int, size: int) -> str:
+    """Hashed once per file state: a batch asks for the same checkpoint once per capture."""
+    path = Path(path)
     digest = hashlib.sha256()
     with open(path, "rb") as fh:
         for block in iter(lambda: fh.read(1 << 20), b""):
