@@ -23,6 +23,7 @@ import tempfile
 import time
 from collections import Counter
 from pathlib import Path
+from statistics import median
 
 from results import append_results, markdown_table
 
@@ -79,6 +80,20 @@ def compute_seconds(summary: dict) -> float:
     return sum(sum(r.get("stage_timings", {}).values()) for r in summary["results"])
 
 
+def metric_medians(results: list[dict]) -> list[list[str]]:
+    """Median, min and max of every metric the captures recorded (failed captures included)."""
+    values: dict[str, list[float]] = {}
+    for result in results:
+        for name, value in result.get("metrics", {}).items():
+            if value == value:  # not NaN
+                values.setdefault(name, []).append(float(value))
+    rows = []
+    for name in sorted(values):
+        v = values[name]
+        rows.append([name, str(len(v)), f"{median(v):.3g}", f"{min(v):.3g}", f"{max(v):.3g}"])
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--captures", type=int, default=4)
@@ -129,6 +144,18 @@ def main() -> None:
         body.append(f"- {count} x {kind}")
     for cid, reason in sorted(last["failed"].items()):
         body.append(f"  - {cid}: {reason[:160]}")
+    medians = metric_medians(last["results"])
+    if medians:
+        body.append("\nPer-capture metrics over the batch (quality gate's inputs; medians):\n")
+        body.append(markdown_table(["metric", "captures", "median", "min", "max"], medians))
+    stage_totals: dict[str, list[float]] = {}
+    for result in last["results"]:
+        for stage, seconds in result.get("stage_timings", {}).items():
+            stage_totals.setdefault(stage, []).append(float(seconds))
+    if stage_totals:
+        body.append("\nStage compute per capture (median s): " + ", ".join(
+            f"{stage} {median(v):.0f}" for stage, v in stage_totals.items())
+            + f"; batch wall {last['measured_wall_s']:.0f} s.")
     text = "\n".join(body)
     print(f"\n{size}\n{text}")
     if not args.quick:
