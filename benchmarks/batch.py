@@ -104,6 +104,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--success-only", action="store_true", help="report success rate and failures only")
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--keep", type=Path, help="move the last batch's data root here instead of deleting it "
+                        "(e.g. the pseudo-label ablation in benchmarks/retrain.py reuses its HOPG runs)")
     args = parser.parse_args()
     if args.quick:
         args.captures, args.steps = 2, 3
@@ -160,6 +162,10 @@ def main() -> None:
     print(f"\n{size}\n{text}")
     if not args.quick:
         append_results(f"Factory batch: {size}", text)
+    if args.keep is not None:
+        shutil.rmtree(args.keep, ignore_errors=True)
+        shutil.move(str(base / f"home-{args.workers[-1]}w"), str(args.keep))
+        print(f"kept the data root of the {args.workers[-1]}-worker batch in {args.keep}", file=sys.stderr)
     shutil.rmtree(base, ignore_errors=True)
 
 
