@@ -318,6 +318,32 @@ def batch(
 
 
 @app.command()
+def retrain(
+    steps: Annotated[Optional[int], typer.Option(help="Fine-tuning steps (default: settings retrain.steps).")] = None,
+    pseudo_fraction: Annotated[Optional[float], typer.Option(help="Share of chunks from pseudo-labelled captures (default: settings).")] = None,
+    no_pseudo: Annotated[bool, typer.Option("--no-pseudo", help="Synthetic captures only (the ablation).")] = False,
+    no_promote: Annotated[bool, typer.Option("--no-promote", help="Register the candidate, never move the champion alias.")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the fine-tuning.")] = 0,
+    name: Annotated[Optional[str], typer.Option(help="Run name (MLflow, and HOSTPG_HOME/retrain/<name>).")] = None,
+) -> None:
+    """Fine-tune the champion HOST on HOPG pseudo-labels + synthetic captures; promote it only if validation improves."""
+    _settings()
+    from flows.retrain import PRIMARY, retrain_host
+
+    try:
+        summary = retrain_host(steps=steps, pseudo_fraction=pseudo_fraction, use_pseudo=not no_pseudo,
+                               promote=not no_promote, seed=seed, name=name)
+    except ValueError as exc:
+        _fail(str(exc))
+    typer.echo(f"pseudo-labelled captures: {len(summary['pseudo_train'])} train, {len(summary['pseudo_val'])} validation"
+               + (f"; left out: {summary['pseudo_skipped']}" if summary["pseudo_skipped"] else ""))
+    typer.echo(f"{PRIMARY}: champion {summary['champion_metrics'][PRIMARY]:.4f} ({summary['champion']}), candidate "
+               f"{summary['candidate_metrics'][PRIMARY]:.4f} (host version {summary['candidate_version']})")
+    typer.echo(summary["decision"])
+    typer.echo(f"MLflow run {summary['mlflow_run_id']} (experiment host-retraining)")
+
+
+@app.command()
 def watch(
     directory: Annotated[Optional[Path], typer.Argument(help="Landing directory (default: HOSTPG_HOME/landing).")] = None,
     interval: Annotated[float, typer.Option(help="Seconds between scans.")] = 60.0,

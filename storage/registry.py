@@ -80,4 +80,48 @@ def champion(settings: Settings) -> ModelChoice | None:
     return ModelChoice(local, f"registry:{REGISTERED_MODEL}/{version.version}")
 
 
-__all__ = ["ModelChoice", "champion", "file_version", "REGISTERED_MODEL", "CHAMPION"]
+def register_candidate(settings: Settings, run_id: str, artifact_uri: str, tags: dict[str, str]) -> str:
+    """A new version of ``host`` from an MLflow run whose artifacts hold ``model.pt``; its number."""
+    from mlflow.exceptions import MlflowException
+
+    client = _client(settings)
+    try:
+        client.get_registered_model(REGISTERED_MODEL)
+    except MlflowException:
+        client.create_registered_model(REGISTERED_MODEL, description="HOST checkpoints: the champion is what "
+                                       "the processing flows load (models:/host@champion).")
+    version = client.create_model_version(REGISTERED_MODEL, source=artifact_uri.rstrip("/"), run_id=run_id,
+                                          tags={k: str(v) for k, v in tags.items()})
+    return str(version.version)
+
+
+def tag_version(settings: Settings, version: str, tags: dict[str, str]) -> None:
+    client = _client(settings)
+    for key, value in tags.items():
+        client.set_model_version_tag(REGISTERED_MODEL, version, key, str(value))
+
+
+def promote(settings: Settings, version: str) -> None:
+    """Point ``champion`` at ``version`` (processing flows pick it up on their next capture)."""
+    _client(settings).set_registered_model_alias(REGISTERED_MODEL, CHAMPION, version)
+
+
+def model_versions(settings: Settings) -> list[dict[str, str]]:
+    """Every registered version with its tags and aliases, oldest first (for reports and tests)."""
+    from mlflow.exceptions import MlflowException
+
+    client = _client(settings)
+    try:
+        versions = client.search_model_versions(f"name='{REGISTERED_MODEL}'")
+    except MlflowException:
+        return []
+    rows = []
+    for found in versions:  # search results carry no aliases; a version lookup does
+        v = client.get_model_version(REGISTERED_MODEL, found.version)
+        rows.append({"version": str(v.version), "run_id": v.run_id or "", "aliases": ",".join(v.aliases or []),
+                     **(v.tags or {})})
+    return sorted(rows, key=lambda row: int(row["version"]))
+
+
+__all__ = ["ModelChoice", "champion", "file_version", "register_candidate", "tag_version", "promote",
+           "model_versions", "REGISTERED_MODEL", "CHAMPION"]

@@ -92,6 +92,39 @@ class QualityThresholds(BaseModel):
         "colours 17.0; the demo's noise-textured blob at 96 px: 12.3 dB). Set it to gate an ablation.")
 
 
+class RetrainSettings(BaseModel):
+    """The pseudo-label retraining loop (flows/retrain.py): data mixture, schedule, promotion.
+
+    Override one with ``HOSTPG_RETRAIN__<FIELD>=value`` or a ``[retrain]`` table in hostpg.toml.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    pseudo_fraction: float = Field(
+        0.5, ge=0.0, le=1.0, description="Share of training chunks drawn from pseudo-labelled captures "
+        "(the rest from synthetic ones); 0 = synthetic only.")
+    steps: int = Field(200, ge=1, description="Fine-tuning steps per retraining run.")
+    lr: float = Field(1e-5, gt=0, description="Base learning rate (the paper's stage 2: 1e-5).")
+    warmup_steps: int = Field(20, ge=0, description="Linear warm-up steps of the learning rate.")
+    views: int = Field(4, ge=2, description="Views per training chunk (CPU cost grows with it).")
+    synthetic_seeds: str = Field("1000-1007", description="Seeds of the synthetic training captures "
+                                 "(synthesised into the store as synth-train-s<seed> when missing).")
+    validation_seeds: str = Field("9000-9001", description="Seeds of the held-out synthetic validation "
+                                  "captures (synth-val-s<seed>): the primary metric is measured on them.")
+    synthetic_views: int = Field(12, ge=4, description="Cameras of synthesised training/validation captures.")
+    synthetic_frames: int = Field(16, ge=5, description="Frames of synthesised captures.")
+    synthetic_size: int = Field(64, ge=32, description="Image side of synthesised captures (px).")
+    pseudo_validation_fraction: float = Field(
+        0.2, ge=0.0, lt=1.0, description="Pseudo-labelled captures held out for validation (chosen by a "
+        "stable hash of the capture id, so the split does not move as captures arrive).")
+    min_frame_psnr_db: float = Field(
+        22.0, description="Pseudo-label quality filter: frames whose HOPG render reaches less PSNR "
+        "against the captured images (all views) are not trained on.")
+    min_improvement: float = Field(
+        0.0, ge=0.0, description="The candidate is promoted only if its primary validation loss is "
+        "lower than the champion's by more than this (absolute).")
+
+
 class Settings(BaseSettings):
     """Effective configuration of hostpg (see module docstring for the precedence)."""
 
@@ -127,6 +160,9 @@ class Settings(BaseSettings):
     quality: QualityThresholds = Field(
         default_factory=QualityThresholds,
         description="Quality-gate thresholds (HOSTPG_QUALITY__MIN_HELDOUT_PSNR_DB=20, or [quality] in TOML).")
+    retrain: RetrainSettings = Field(
+        default_factory=RetrainSettings,
+        description="Pseudo-label retraining (HOSTPG_RETRAIN__STEPS=200, or [retrain] in TOML).")
 
     @field_validator("home", mode="after")
     @classmethod
@@ -193,6 +229,7 @@ class Settings(BaseSettings):
                                              "stage_timeout_s", "hopg_time_limit_s", "hopg_max_retries",
                                              "hopg_cpus_per_job")},
             **{f"quality.{k}": v for k, v in self.quality.model_dump().items()},
+            **{f"retrain.{k}": v for k, v in self.retrain.model_dump().items()},
         }
 
 

@@ -72,8 +72,9 @@ def validation_chunks(captures: list[CaptureTensors], frames: int, views: int = 
     chunks = []
     for cap in captures:
         view_ids = evenly_spaced_views(cap.n_views, views)
-        for k in range(per_capture):
-            start = round(k * (cap.n_frames - frames) / max(per_capture - 1, 1))
+        starts = cap.valid_starts(frames)  # pseudo-labelled captures may have dropped frames
+        for k in range(min(per_capture, len(starts))):
+            start = starts[round(k * (len(starts) - 1) / max(per_capture - 1, 1))]
             chunks.append(sampler.chunk(cap, start, view_ids, jitter=False))
     return chunks
 

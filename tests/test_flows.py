@@ -201,3 +201,78 @@ def test_watch_landing_ingests_complete_folders_once(factory, tmp_path: Path) ->
     third = watch_landing(str(landing), stable_s=0.0, process=False)
     assert third == {"ingested": [], "failed": {}, "processed": {}}
     assert {"rig-ready", "rig-quiet"} <= set(CaptureStore(factory.captures_dir).list())
+
+
+# ---- the pseudo-label retraining loop (flows/retrain.py) --------------------------------------------
+RETRAIN = {"HOSTPG_RETRAIN__SYNTHETIC_SEEDS": "31", "HOSTPG_RETRAIN__VALIDATION_SEEDS": "41",
+           "HOSTPG_RETRAIN__SYNTHETIC_VIEWS": "6", "HOSTPG_RETRAIN__SYNTHETIC_FRAMES": "6",
+           "HOSTPG_RETRAIN__SYNTHETIC_SIZE": "64", "HOSTPG_RETRAIN__MIN_FRAME_PSNR_DB": "5",
+           "HOSTPG_RETRAIN__PSEUDO_VALIDATION_FRACTION": "0", "HOSTPG_RETRAIN__WARMUP_STEPS": "1"}
+
+
+def _corrupt_pseudo_labels(settings, capture_id: str, run_id: str) -> None:
+    """Replace a run's committed pseudo/ with deliberately wrong labels under the same key."""
+    from storage.asset_store import AssetStore
+    from tasks.pseudo_labels import PSEUDO_STAGE, corrupt_labels, read_labels, write_labels
+
+    run = AssetStore(settings.assets_dir).open_run(capture_id, run_id)
+    old = run.read_stage(PSEUDO_STAGE)
+    attrs = {k: old.attrs[k] for k in ("config", "summary", "hopg_config_hash")}
+    key, labels = old.attrs["config_hash"], corrupt_labels(read_labels(old), seed=1)
+    with run.write_stage(PSEUDO_STAGE, config_hash=key) as group:
+        write_labels(group, labels)
+        group.attrs.update(attrs)
+
+
+def test_pseudo_labels_retraining_and_promotion_gate(factory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Real HOPG runs -> pseudo-labels close to gt/ -> a fine-tuned candidate measured against the
+    champion and registered; a candidate trained on corrupted labels is not promoted."""
+    for key, value in RETRAIN.items():
+        monkeypatch.setenv(key, value)
+    from flows.process import process_capture
+    from flows.retrain import PRIMARY, retrain_host
+    from storage.asset_store import AssetStore
+    from storage.registry import CHAMPION, model_versions
+    from tasks.pseudo_labels import PSEUDO_STAGE, successful_runs
+
+    for cid in ("cap-a", "cap-b"):  # done already by the tests above (their stages are skipped), or now
+        assert process_capture(cid, predictions="gt-noise", hopg_steps=HOPG_STEPS)["success"]
+    runs = dict(successful_runs(factory))
+    assert {"cap-a", "cap-b"} <= set(runs)
+
+    clean = retrain_host(steps=2, name="loop-clean")
+    assert sorted(i.split("@")[0] for i in clean["pseudo_train"]) == sorted(runs)
+    for cid in ("cap-a", "cap-b"):  # the labels are rendered from the fit and agree with the truth
+        summary = AssetStore(factory.assets_dir).open_run(cid, runs[cid], mode="r").read_stage(PSEUDO_STAGE).attrs["summary"]
+        assert summary["frames_kept"] == 6
+        assert summary["label_pixel_accuracy"] > 0.9 and summary["label_depth_absrel"] < 0.05, summary
+    before, after = clean["champion_metrics"][PRIMARY], clean["candidate_metrics"][PRIMARY]
+    assert np.isfinite(before) and np.isfinite(after) and before > 0
+    assert clean["promoted"] == (after < before)
+    versions = model_versions(factory)
+    assert [v["version"] for v in versions] == [clean["candidate_version"]]
+    assert float(versions[0][PRIMARY]) == pytest.approx(after, abs=1e-5)
+    assert (CHAMPION in versions[0]["aliases"]) == clean["promoted"]
+
+    for cid, rid in runs.items():
+        _corrupt_pseudo_labels(factory, cid, rid)
+    monkeypatch.setenv("HOSTPG_RETRAIN__LR", "3e-3")
+    bad = retrain_host(steps=4, pseudo_fraction=1.0, name="loop-corrupted")
+    assert bad["candidate_metrics"][PRIMARY] > bad["champion_metrics"][PRIMARY]
+    assert not bad["promoted"] and bad["decision"].startswith("kept the champion")
+    versions = {v["version"]: v for v in model_versions(factory)}
+    assert CHAMPION not in versions[bad["candidate_version"]]["aliases"]
+    assert versions[bad["candidate_version"]]["decision"] == bad["decision"]
+    if clean["promoted"]:  # the champion the corrupted run was compared with came from the registry
+        assert bad["champion"] == f"registry:host/{clean['candidate_version']}"
+        assert CHAMPION in versions[clean["candidate_version"]]["aliases"]
+
+
+def test_pseudo_validation_split_is_stable() -> None:
+    from flows.retrain import held_out
+
+    ids = [f"capture-{i:03d}" for i in range(400)]
+    split = [held_out(cid, 0.2) for cid in ids]
+    assert split == [held_out(cid, 0.2) for cid in ids]  # the same every time
+    assert 0.12 < np.mean(split) < 0.28
+    assert all(held_out(cid, 0.5) for cid, h in zip(ids, split) if h)  # a larger share keeps those held out

@@ -322,10 +322,17 @@ class SceneFit:
                 "step_seconds": torch.tensor(self.step_seconds, dtype=torch.float64), "pruned": self.pruned,
                 "collisions": [{k: float(v) for k, v in c.items()} for c in self.collisions]}
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_fields(self, fields: dict[str, dict[str, Tensor]]) -> None:
+        """Load fitted fields ({module name: state dict}, e.g. read back from ``hopg/fields``),
+        resizing pruned or densified parameters to their saved shapes."""
         for name, module in self.modules().items():
-            _match_shapes(module, state["modules"][name])
-            module.load_state_dict(state["modules"][name])
+            if name not in fields:
+                raise KeyError(f"no saved state for the {name!r} field (saved: {sorted(fields)})")
+            _match_shapes(module, fields[name])
+            module.load_state_dict(fields[name])
+
+    def load_state_dict(self, state: dict) -> None:
+        self.load_fields(state["modules"])
         self.opt = self._make_optimizer()
         self.opt.load_state_dict(state["optimizer"])
         self.base_lrs = dict(state["base_lrs"])

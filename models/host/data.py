@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+import zarr
 
 from storage.capture_store import Capture
 
@@ -104,35 +105,64 @@ class CaptureTensors:
     def n_frames(self) -> int:
         return int(self.images.shape[1])
 
+    frame_valid: torch.Tensor | None = None
+    """[N] bool: frames whose labels may be trained on (None: all). Pseudo-labels keep only the
+    frames that passed their quality filter; a training window never spans a dropped frame."""
+
+    def valid_starts(self, frames: int) -> list[int]:
+        """First frames f such that f..f+frames-1 are all valid."""
+        N = self.n_frames
+        if self.frame_valid is None:
+            return list(range(N - frames + 1))
+        ok = self.frame_valid.bool().tolist()
+        return [f for f in range(N - frames + 1) if all(ok[f:f + frames])]
+
     @classmethod
-    def load(cls, capture: Capture, size: int) -> "CaptureTensors":
-        """Read a synthetic capture (frames + gt/) and resize it to ``size`` x ``size``."""
-        cid = capture.capture_id
-        if not capture.has_ground_truth:
-            raise TrainingDataError(f"capture {cid!r} has no gt/ group: only synthetic (or pseudo-labelled) "
-                                    "captures can train HOST")
-        gt = capture.group["gt"]
-        missing = [k for k in ("depth", "masks", "object_to_world", "hands") if k not in gt]
+    def load(cls, capture: Capture, size: int, labels: zarr.Group | None = None,
+             name: str | None = None) -> "CaptureTensors":
+        """Read a capture's frames and its labels, resized to ``size`` x ``size``.
+
+        labels: a group in the layout of a synthetic capture's ``gt/`` (depth and masks [V, N, H, W],
+        object_to_world [N, 4, 4], hands/{betas [2, 10], pose [N, 2, 16, 3], trans [N, 2, 3],
+        present [N, 2]}, optionally frame_valid [N]); default: the capture's own ``gt/``. Pseudo-labels
+        (tasks/pseudo_labels.py) use this layout, possibly at a lower resolution than the frames.
+        name: the id shown in errors and logs (default: the capture id).
+        """
+        cid = name or capture.capture_id
+        if labels is None:
+            if not capture.has_ground_truth:
+                raise TrainingDataError(f"capture {cid!r} has no gt/ group: only synthetic (or pseudo-labelled) "
+                                        "captures can train HOST")
+            labels = capture.group["gt"]
+        missing = [k for k in ("depth", "masks", "object_to_world", "hands") if k not in labels]
         if missing:
-            raise TrainingDataError(f"capture {cid!r}: gt/ lacks {', '.join(missing)}")
+            raise TrainingDataError(f"capture {cid!r}: labels {labels.path or labels.store} lack {', '.join(missing)}")
         V, N, H, W = capture.n_views, capture.n_frames, capture.height, capture.width
+        if tuple(labels["depth"].shape[:2]) != (V, N) or tuple(labels["masks"].shape[:2]) != (V, N):
+            raise TrainingDataError(f"capture {cid!r}: label maps cover {tuple(labels['depth'].shape[:2])} "
+                                    f"(views, frames), the capture {(V, N)}")
         images = []
         for v in range(V):
             frames = torch.from_numpy(capture.chunk(0, N, [v])[:, 0]).permute(0, 3, 1, 2)  # [N, 3, H, W]
             small = resize_images(frames.float() / 255.0, size)
             images.append((small * 255.0).round().clamp(0, 255).to(torch.uint8))
-        depth, masks = ground_truth_maps(capture, size)
+        depth = torch.stack([resize_depth(torch.from_numpy(np.asarray(labels["depth"][v], np.float32)), size)
+                             for v in range(V)])
+        masks = torch.stack([resize_nearest(torch.from_numpy(np.asarray(labels["masks"][v], np.uint8)), size)
+                             for v in range(V)])
         cams = capture.cameras
-        hands = gt["hands"]
+        hands = labels["hands"]
+        valid = torch.from_numpy(np.asarray(labels["frame_valid"][:], bool)) if "frame_valid" in labels else None
         return cls(
             capture_id=cid, images=torch.stack(images), depth=depth, masks=masks,
             K=scale_intrinsics(torch.from_numpy(cams.K).float(), size / W, size / H),
             world_to_cam=torch.from_numpy(cams.world_to_cam).float(),
-            object_to_world=torch.from_numpy(np.asarray(gt["object_to_world"][:], np.float32)),
+            object_to_world=torch.from_numpy(np.asarray(labels["object_to_world"][:], np.float32)),
             hand_betas=torch.from_numpy(np.asarray(hands["betas"][:], np.float32)),
             hand_pose=torch.from_numpy(np.asarray(hands["pose"][:], np.float32)),
             hand_trans=torch.from_numpy(np.asarray(hands["trans"][:], np.float32)),
             hand_present=torch.from_numpy(np.asarray(hands["present"][:], bool)),
+            frame_valid=valid,
         )
 
 
@@ -187,17 +217,24 @@ def color_jitter(images: torch.Tensor, strength: float, generator: torch.Generat
 class ChunkSampler:
     """Random training chunks over a set of loaded captures (deterministic given the seed)."""
 
-    def __init__(self, captures: list[CaptureTensors], config: SamplerConfig = SamplerConfig(), seed: int = 0):
+    def __init__(self, captures: list[CaptureTensors], config: SamplerConfig = SamplerConfig(), seed: int = 0,
+                 weights: list[float] | None = None):
+        """weights: relative sampling weight of each capture (default uniform); the retraining mixture
+        of synthetic and pseudo-labelled captures sets them."""
         if not captures:
             raise TrainingDataError("no training captures")
-        short = [c.capture_id for c in captures if c.n_frames < config.frames]
+        self.starts = [c.valid_starts(config.frames) for c in captures]
+        short = [c.capture_id for c, s in zip(captures, self.starts) if not s]
         if short:
-            raise TrainingDataError(f"captures shorter than {config.frames} frames: {short}")
+            raise TrainingDataError(f"captures without {config.frames} consecutive (valid) frames: {short}")
         few = [c.capture_id for c in captures if c.n_views < config.min_views]
         if few:
             raise TrainingDataError(f"captures with fewer than {config.min_views} views: {few}")
+        if weights is not None and (len(weights) != len(captures) or min(weights) < 0 or sum(weights) <= 0):
+            raise TrainingDataError(f"sampling weights {weights} do not fit {len(captures)} captures")
         self.captures = captures
         self.config = config
+        self.weights = None if weights is None else torch.tensor(weights, dtype=torch.float64)
         self.generator = torch.Generator().manual_seed(seed)
 
     def _randint(self, low: int, high: int) -> int:
@@ -229,8 +266,12 @@ class ChunkSampler:
         n_views = self._randint(cfg.min_views, max_views)
         chunks = []
         for _ in range(batch_size):
-            cap = self.captures[self._randint(0, len(self.captures) - 1)]
-            start = self._randint(0, cap.n_frames - cfg.frames)
+            if self.weights is None:
+                index = self._randint(0, len(self.captures) - 1)
+            else:
+                index = int(torch.multinomial(self.weights, 1, generator=self.generator))
+            cap, starts = self.captures[index], self.starts[index]
+            start = starts[self._randint(0, len(starts) - 1)]
             views = torch.randperm(cap.n_views, generator=self.generator)[:n_views].tolist()
             chunks.append(self.chunk(cap, start, views))
         return collate(chunks)
