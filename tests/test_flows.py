@@ -267,6 +267,15 @@ def test_pseudo_labels_retraining_and_promotion_gate(factory, monkeypatch: pytes
         assert bad["champion"] == f"registry:host/{clean['candidate_version']}"
         assert CHAMPION in versions[clean["candidate_version"]]["aliases"]
 
+    # processing flows load models:/host@champion once it exists: the registered file, byte for byte
+    from flows.pipeline import resolve_host_model
+    from storage.registry import promote
+
+    promote(factory, clean["candidate_version"])
+    chosen = resolve_host_model("champion", factory)
+    assert chosen.version == f"registry:host/{clean['candidate_version']}"
+    assert chosen.path.read_bytes() == Path(clean["candidate_path"]).read_bytes()
+
 
 def test_pseudo_validation_split_is_stable() -> None:
     from flows.retrain import held_out
