@@ -9,6 +9,7 @@ Skip it with `-k "not up_run_flow_down"`; the config checks take a second.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import re
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from prefect import Flow
 
 from conftest import make_landing
 
@@ -192,8 +194,8 @@ def test_deploy_configs() -> None:
     for entrypoint in entrypoints.values():
         path, function = entrypoint.split(":")
         assert re.fullmatch(r"[\w/]+\.py", path) and function.isidentifier()
-        if (REPO / path).exists():  # flows still being added are checked once they exist
-            assert re.search(rf"^def {function}\(", (REPO / path).read_text(), re.M), entrypoint
+        module = importlib.import_module(path[:-3].replace("/", "."))
+        assert isinstance(getattr(module, function), Flow), entrypoint
     assert {d["work_pool"]["name"] for d in deployments.values()} == {"hostpg-process"}
     assert deployments["watch-landing"]["schedules"] == [{"interval": 60}]
     assert deployments["watch-landing"]["parameters"] == {"directory": "{{ $HOSTPG_HOME }}/landing"}
