@@ -11,7 +11,8 @@
    two hands (21 views x 30 frames at 128 px) from GT-perturbed inputs (object 3 deg / 5 mm, hand
    joints 10 deg, hand 5 mm): wall time, time per step next to the paper's ~0.6 s on an A100, and
    the issue's figures against their targets; ``--ablations`` adds the job without the offline
-   collision phase (penetration) and with the baseline colour model (albedo).
+   collision phase (penetration), with the baseline colour model (albedo) and with surface ARAP
+   in place of Tet-ARAP (canonical hand volume kept, % of the GT shape's rest volume).
 
 Usage: python benchmarks/hopg.py [--parts step,fit,job] [--ablations] [--quick] [--steps 300] [--size 128]
        [--views-per-frame 4] [--points 3000] [--threads 1]
@@ -114,7 +115,8 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False) 
     cases = [] if skip_main else [("HOPG job, cpu profile", {})]
     if ablations:
         cases += [("ablation: no offline collision phase", {"collisions": False}),
-                  ("ablation: baseline colour model", {"appearance": "baseline"})]
+                  ("ablation: baseline colour model", {"appearance": "baseline"}),
+                  ("ablation: surface ARAP (not tet)", {"arap": "surface"})]
     rows = []
     for label, kw in cases:
         t0 = time.perf_counter()
@@ -123,8 +125,10 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False) 
         rows.append([label, f"{wall:.0f} s", f"{m['seconds_per_step']:.2f} s ({m['seconds_per_step'] / 0.6:.1f}x the paper's 0.6 s)",
                      f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}",
                      f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m.get('max_penetration_mm', float('nan')):.2f}",
-                     f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}"])
-    rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline"])
+                     f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}",
+                     f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}"])
+    rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
+                 "tet closer to 100 than surface"])
     note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed 5; 4 held-out views; "
             f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
     return rows, note
@@ -134,7 +138,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
     ap.add_argument("--parts", default="step,fit,job", help="comma-separated: step, fit, job")
-    ap.add_argument("--ablations", action="store_true", help="job without collisions and with the baseline colours")
+    ap.add_argument("--ablations", action="store_true",
+                    help="job without collisions, with the baseline colours and with surface ARAP")
     ap.add_argument("--only-ablations", action="store_true", help="with --ablations: skip the main job run")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=128)
@@ -190,7 +195,7 @@ def main() -> None:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
-                      "object albedo PSNR (dB)"]
+                      "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)"]
             table = markdown_table(header, job)
             print(table)
             print(note)

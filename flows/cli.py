@@ -216,6 +216,7 @@ def hopg(
     steps: Annotated[Optional[int], typer.Option(help="Override the profile's steps.")] = None,
     appearance: Annotated[str, typer.Option(help="decomposed (HOPG) | baseline (3DGS SH colour).")] = "decomposed",
     no_collisions: Annotated[bool, typer.Option("--no-collisions", help="Skip the offline collision phases.")] = False,
+    arap: Annotated[str, typer.Option(help="tet (HOPG Tet-ARAP) | surface (ablation: surface ARAP of the hand skin).")] = "tet",
     seed: Annotated[int, typer.Option(help="Seed of the fit (and of the GT noise).")] = 0,
     device: Annotated[Optional[str], typer.Option(help="cpu | cuda (default: settings).")] = None,
 ) -> None:
@@ -230,7 +231,7 @@ def hopg(
     try:
         summary = run_hopg(capture_id, AssetStore(settings.assets_dir), CaptureStore(settings.captures_dir),
                            profile=profile, from_gt_noise=GtNoise(seed=seed) if from_gt_noise else None, seed=seed,
-                           steps=steps, appearance=appearance, collisions=not no_collisions,
+                           steps=steps, appearance=appearance, collisions=not no_collisions, arap=arap,
                            device=device or settings.torch_device, progress=sys.stderr.isatty())
     except (HopgInputError, TrackingInputError, ValueError) as exc:
         _fail(str(exc))

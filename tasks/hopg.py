@@ -32,7 +32,7 @@ from models.hand import hand_model
 from models.hand.collision import ReferenceSurface
 from models.hopg.fields import OBJECT_LABEL
 from models.hopg.fit import FitConfig, SceneFit
-from models.hopg.hands import HandField
+from models.hopg.hands import ARAP_KINDS, ArapKind, HandField
 from models.hopg.losses import LossWeights, psnr, ssim
 from models.hopg.ply import save_object_field
 from models.hopg.scene import render_frame, render_reflectance
@@ -134,16 +134,19 @@ def job_hash(capture: Capture, profile: HopgProfile, seed: int, source: str, ext
 def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore | None = None, *,
              profile: str | HopgProfile = "cpu", from_gt_noise: GtNoise | None = None, seed: int = 0,
              steps: int | None = None, weights: LossWeights | None = None, appearance: str = "decomposed",
-             collisions: bool = True, device: str = "cpu", cache_dir: Path | None = None,
+             collisions: bool = True, arap: ArapKind = "tet", device: str = "cpu", cache_dir: Path | None = None,
              progress: bool = False, stop_after: int | None = None, run: AssetRun | None = None) -> dict[str, Any]:
     """Run (or resume) the HOPG job of one capture; returns a summary with the metrics.
 
-    steps / weights / appearance / collisions override the profile (ablations). ``stop_after``
+    steps / weights / appearance / collisions / arap override the profile (ablations; arap
+    "surface" swaps Tet-ARAP for surface ARAP of the embedded hand surface). ``stop_after``
     ends the process's work after that many steps with the checkpoint written (a test of resuming).
     ``run``: the asset run to read track/ + host/ from and write into (the pipeline's run); by
     default the latest run with track/ (or, from GT noise, a new run), resuming a matching checkpoint.
     """
     prof = profile_named(profile) if isinstance(profile, str) else profile
+    if arap not in ARAP_KINDS:
+        raise ValueError(f"hopg: arap must be one of {ARAP_KINDS}, got {arap!r}")
     if steps is not None:
         prof = replace(prof, steps=steps)
     if isinstance(capture, str):
@@ -174,6 +177,8 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
                                  host_run.read_stage(HOST_STAGE) if host_run else None, where, prof.max_size)
     options = {"weights": asdict(weights or LossWeights()), "appearance": appearance, "collisions": collisions,
                "source_attrs": inputs.source_attrs, "track_run": target_run.run_id if target_run else None}
+    if arap != "tet":  # only then: the hashes of existing (tet) jobs stay valid
+        options["arap"] = arap
     config_hash = job_hash(capture, prof, seed, inputs.source, options)
     if run is not None:
         if run.attrs.get("hopg_config_hash") != config_hash:  # a checkpoint of another config is stale
@@ -187,8 +192,8 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
         run.group.attrs["hopg_config_hash"] = config_hash
     run.set_stage_state(HOPG_STAGE, "running")
     try:
-        return _fit_and_commit(capture, run, inputs, prof, seed, weights, appearance, collisions, train, held_out,
-                               config_hash, device, cache_dir or assets.root.parent / "cache" / "tetproxy",
+        return _fit_and_commit(capture, run, inputs, prof, seed, weights, appearance, collisions, arap, train,
+                               held_out, config_hash, device, cache_dir or assets.root.parent / "cache" / "tetproxy",
                                progress, stop_after)
     except Exception as exc:
         run.set_stage_state(HOPG_STAGE, "failed", reason=f"{type(exc).__name__}: {exc}")
@@ -196,8 +201,10 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
 
 
 def build_fit(inputs: HopgInputs, prof: HopgProfile, seed: int, weights: LossWeights | None, appearance: str,
-              collisions: bool, train: list[int], device: str = "cpu", cache_dir: Path | None = None) -> SceneFit:
-    """The SceneFit of a job's inputs (hands anchored on the tet proxies of their shapes)."""
+              collisions: bool, train: list[int], device: str = "cpu", cache_dir: Path | None = None,
+              arap: ArapKind = "tet") -> SceneFit:
+    """The SceneFit of a job's inputs (hands anchored on the tet proxies of their shapes, with
+    the ``arap`` regulariser of :class:`~models.hopg.hands.HandField`)."""
     cfg = prof.fit_config(seed, weights, appearance)
     if not collisions:
         cfg = replace(cfg, collision_every=0, collision_self=False, weights=replace(cfg.weights, collision=0.0))
@@ -206,17 +213,18 @@ def build_fit(inputs: HopgInputs, prof: HopgProfile, seed: int, weights: LossWei
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             hands = HandField(inputs.hands, appearance=appearance, per_face=prof.hand_per_face,
-                              face_stride=prof.hand_face_stride, with_vertices=prof.hand_vertex_anchors, cache_dir=cache_dir, device=device)
+                              face_stride=prof.hand_face_stride, with_vertices=prof.hand_vertex_anchors, arap=arap,
+                              cache_dir=cache_dir, device=device)
     return SceneFit(inputs.images, inputs.K, inputs.world_to_cam, inputs.object_poses, inputs.points, inputs.normals,
                     inputs.colours, train, cfg, hands=hands, hand_present=inputs.hand_present,
                     object_mesh=inputs.object_mesh if collisions else None, device=device)
 
 
 def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: HopgProfile, seed: int,
-                    weights: LossWeights | None, appearance: str, collisions: bool, train: list[int],
+                    weights: LossWeights | None, appearance: str, collisions: bool, arap: ArapKind, train: list[int],
                     held_out: list[int], config_hash: str, device: str, cache_dir: Path, progress: bool,
                     stop_after: int | None) -> dict[str, Any]:
-    fit = build_fit(inputs, prof, seed, weights, appearance, collisions, train, device, cache_dir)
+    fit = build_fit(inputs, prof, seed, weights, appearance, collisions, train, device, cache_dir, arap)
     ckpt = files_dir(run) / CHECKPOINT
     resumed_from = 0
     if ckpt.is_file():
@@ -252,7 +260,7 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
                     "pruned_splats": fit.pruned})
     with run.write_stage(HOPG_STAGE, config_hash=config_hash) as group:
         write_hopg_group(group, fit, inputs, renders, held_out, metrics)
-        group.attrs.update({"profile": asdict(prof), "seed": seed, "appearance": appearance,
+        group.attrs.update({"profile": asdict(prof), "seed": seed, "appearance": appearance, "arap": arap,
                             "collisions_enabled": collisions, "source": inputs.source, "notes": inputs.notes,
                             "lpips": fit.lpips_report, "resumed_from_step": resumed_from, "train_views": train})
     files = files_dir(run)
@@ -304,10 +312,12 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
 
 @torch.no_grad()
 def hand_metrics(fit: SceneFit, reference: ReferenceSurface | None) -> dict[str, float]:
-    """Max penetration into the object (mm, over frames and hands; needs the closed object mesh)
-    and hand vertex jitter (mm)."""
+    """Max penetration into the object (mm, over frames and hands; needs the closed object mesh),
+    hand vertex jitter (mm) and the canonical hand volume kept (% of the rest volume of the hand's
+    shape; mean and min over present frames and hands; the surface-vs-tet ARAP ablation's measure)."""
     out: dict[str, float] = {}
-    verts = {s: v.double().cpu().numpy() for s, v in fit.hands.vertices().items()}
+    posed = fit.hands.posed()
+    verts = {s: o.vertices.double().cpu().numpy() for s, o in posed.items()}
     if reference is not None:
         poses = fit.obj.poses().double().cpu().numpy()
         depth = 0.0
@@ -318,6 +328,11 @@ def hand_metrics(fit: SceneFit, reference: ReferenceSurface | None) -> dict[str,
         out["max_penetration_mm"] = 1000 * depth
     jitter = [np.linalg.norm(np.diff(v, 2, axis=0), axis=-1).mean() for v in verts.values() if len(v) > 2]
     out["hand_jitter_mm"] = float(1000 * np.mean(jitter)) if jitter else 0.0
+    kept = [k.double().cpu().numpy()[fit.hand_present[s]] for s, k in fit.hands.volume_kept(posed=posed).items()]
+    kept = np.concatenate(kept)
+    if kept.size:
+        out["hand_volume_kept_pct_mean"] = float(100 * kept.mean())
+        out["hand_volume_kept_pct_min"] = float(100 * kept.min())
     return out
 
 

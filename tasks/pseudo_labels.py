@@ -108,7 +108,7 @@ def restore_fit(capture: Capture, run: AssetRun, cache_dir: Path | None = None,
     prof = HopgProfile(**hopg.attrs["profile"])
     inputs = _job_inputs(capture, run, hopg, prof)
     fit = build_fit(inputs, prof, int(hopg.attrs["seed"]), None, hopg.attrs.get("appearance", "decomposed"),
-                    False, list(hopg.attrs["train_views"]), device, cache_dir)
+                    False, list(hopg.attrs["train_views"]), device, cache_dir, hopg.attrs.get("arap", "tet"))
     fields = {name: {key: torch.as_tensor(np.asarray(array[...]), device=fit.device)
                      for key, array in group.arrays()}
               for name, group in hopg["fields"].groups()}

@@ -1,17 +1,22 @@
-"""Tet-ARAP and Laplacian energies: rigid invariance, stretch, reflections, exact gradients."""
+"""Tet-ARAP, surface ARAP, volume kept and Laplacian: rigid invariance, stretch, reflections, exact gradients."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
+import trimesh
 
 from models.hand.arap import (
     ARAP_WEIGHT,
     LAPLACIAN_WEIGHT,
     best_rotations,
     laplacian_energy,
+    surface_arap_cells,
+    surface_arap_energy,
     tet_arap_energy,
     tet_mesh_edges,
+    volume_kept,
 )
 from models.hand.lbs import axis_angle_to_matrix
 
@@ -127,3 +132,57 @@ def test_laplacian_zero_for_constant_offsets_and_penalises_noise_more_than_smoot
     assert float(laplacian_energy(noise, edges)) > 10 * float(laplacian_energy(smooth, edges))
     x = noise.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda o: laplacian_energy(o, edges), (x,), eps=1e-8, atol=1e-8)
+
+
+def _sphere(subdivisions: int = 2, radius: float = 0.01, jitter: float = 0.2, seed: int = 0):
+    """A closed icosphere (1 cm radius) with jittered vertices, so the cotangent weights differ."""
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    rng = np.random.default_rng(seed)
+    spacing = radius * 1.1 / 2 ** subdivisions
+    v = m.vertices + rng.uniform(-jitter, jitter, m.vertices.shape) * spacing
+    return torch.tensor(v, dtype=torch.float64), torch.tensor(m.faces, dtype=torch.int64)
+
+
+def test_surface_arap_is_zero_under_random_rigid_motions_below_1e_10():
+    rest, faces = _sphere()
+    cells = surface_arap_cells(rest, faces)
+    assert bool((cells.weights >= 0).all()) and cells.edges.shape == (3 * faces.shape[0] // 2, 2)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(10):
+        R = axis_angle_to_matrix(torch.randn(3, generator=g, dtype=torch.float64) * 2.0)
+        t = torch.randn(3, generator=g, dtype=torch.float64) * 0.3
+        moved = rest @ R.T + t
+        assert float(surface_arap_energy(moved, rest, cells)) < 1e-10
+        assert float(surface_arap_energy(moved, rest, faces)) < 1e-10  # faces: the cells built on the fly
+
+
+def test_surface_arap_is_positive_under_non_rigid_deformation_and_normalised_like_tet_arap():
+    rest, faces = _sphere()
+    stretch = rest * torch.tensor([1.2, 1.0, 1.0], dtype=torch.float64)
+    g = torch.Generator().manual_seed(2)
+    bumpy = rest + 0.001 * torch.randn(rest.shape, generator=g, dtype=torch.float64)
+    e = surface_arap_energy(torch.stack([rest, stretch, bumpy]), rest, faces)
+    assert e.shape == (3,) and float(e[0]) < 1e-12 and float(e[1]) > 1e-3 and float(e[2]) > 1e-3
+    # uniform scale s: R = I, every edge off by (s - 1) e, so the normalised energy is (s - 1)^2 for both
+    vt, tets = _grid_tets()
+    for s in (0.8, 1.3):
+        assert float(surface_arap_energy(rest * s, rest, faces)) == pytest.approx((s - 1) ** 2, rel=1e-9)
+        assert float(tet_arap_energy(vt * s, vt, tets)) == pytest.approx((s - 1) ** 2, rel=1e-9)
+
+
+def test_surface_arap_gradient_matches_finite_differences():
+    rest, faces = _sphere(subdivisions=1)
+    cells = surface_arap_cells(rest, faces)
+    g = torch.Generator().manual_seed(4)
+    deformed = (rest + 0.001 * torch.randn(rest.shape, generator=g, dtype=torch.float64)).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: surface_arap_energy(x, rest, cells), (deformed,), eps=1e-7, atol=1e-6)
+
+
+def test_volume_kept_is_one_under_rigid_motion_and_s_cubed_under_uniform_scale():
+    rest, tets = _grid_tets()
+    R = axis_angle_to_matrix(torch.tensor([0.7, -1.2, 0.4], dtype=torch.float64))
+    moved = rest @ R.T + torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+    kept = volume_kept(torch.stack([moved, rest * 0.9, rest * 1.1]), rest, tets)
+    assert kept.shape == (3,)
+    assert float(kept[0]) == pytest.approx(1.0, abs=1e-12)
+    assert kept[1:].tolist() == pytest.approx([0.9 ** 3, 1.1 ** 3], rel=1e-12)

@@ -215,3 +215,25 @@ def test_regularisers_vanish_at_init_and_temporal_term_at_constant_velocity(hand
             field.hands[side].hand_transl.copy_(torch.arange(4.0)[:, None] ** 2 * accel)
     expected = float((2 * accel).square().sum())  # every keypoint's second difference is 2 a
     assert field.temporal_smoothness([0, 1, 2, 3]).item() == pytest.approx(expected, rel=1e-3)
+
+
+def test_surface_arap_regulariser_is_finite_has_mlp_gradients_and_keeps_the_state_dict(hands, proxies):
+    field = two_hand_field(hands, proxies, frames=3, arap="surface")
+    assert field.state_dict().keys() == two_hand_field(hands, proxies, frames=3).state_dict().keys()
+    reg = field.regularisers([0, 2])
+    assert set(reg) == {"arap", "laplacian"} and reg["arap"] < 1e-8  # rest = M rho_c: zero offsets cost nothing
+    kept = field.volume_kept([0, 2])
+    assert set(kept) == {"left", "right"} and kept["right"].shape == (2,)
+    assert torch.allclose(kept["right"], torch.ones(2), atol=1e-4)
+    mlp = field.hands["right"].volumetric.deformation_mlp
+    with torch.no_grad():
+        mlp.net[-1].weight.normal_(0.0, 1e-2, generator=torch.Generator().manual_seed(0))  # offsets up to ~7 mm
+    reg = field.regularisers([0, 2])
+    assert torch.isfinite(reg["arap"]) and reg["arap"] > 1e-6
+    reg["arap"].backward()
+    grads = [p.grad for p in mlp.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads) and mlp.net[-1].weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        assert float(field.volume_kept([0])["right"][0]) != pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(ValueError, match="arap must be one of"):
+        two_hand_field(hands, proxies, arap="cotangent")

@@ -1,7 +1,8 @@
-"""Tet-ARAP and Laplacian regularisers for the volumetric hand (HOPG, supplementary B.2).
+"""Tet-ARAP, surface ARAP and Laplacian regularisers for the volumetric hand (HOPG, supplementary B.2).
 
-Both act on the canonical tetrahedral mesh: ``rest`` is rho_c, ``deformed`` is
-rho'_c = rho_c + MLP(rho_c, pose) (see :mod:`models.hand.volumetric`).
+Tet-ARAP and the Laplacian act on the canonical tetrahedral mesh: ``rest`` is rho_c,
+``deformed`` is rho'_c = rho_c + MLP(rho_c, pose) (see :mod:`models.hand.volumetric`);
+surface ARAP (the ablation) on the embedded surface M rho'_c against M rho_c.
 
 Tet-ARAP (the paper's edge form, one rotation per tetrahedron)::
 
@@ -20,6 +21,23 @@ envelope theorem its gradient equals the gradient with R held at the
 minimiser. This is exact and avoids the SVD backward pass, which is infinite
 at the rest state (three equal singular values).
 
+Surface ARAP (Sorkine & Alexa 2007; the ablation against Tet-ARAP) acts on a triangle
+surface instead, one rotation R_i per vertex for its one-ring cell::
+
+    E_surf = sum_i sum_{j in N(i)} w_ij || (p'_i - p'_j) - R_i (p_i - p_j) ||^2
+             / sum_i sum_{j in N(i)} w_ij || p_i - p_j ||^2
+
+with the rest-mesh cotangent weights w_ij = (cot a_ij + cot b_ij) / 2 of the paper, clamped
+at zero. Cotangent rather than uniform: the hand surface is far from uniform (small faces on
+the fingers, large ones on the back of the hand), and the cotangent weights make the sum a
+discretisation of the continuous stretch energy that does not depend on the tessellation;
+summed over a triangle, cot(angle) x (opposite edge)^2 is four times its area, so the
+normaliser is (up to the clamp) proportional to the surface area and the energy is an
+area-weighted mean like the tet one. Negative cotangent sums (non-Delaunay edges) would make
+the energy indefinite, hence the clamp. R_i is again held without gradient (envelope theorem).
+A surface energy does not see the inside: a closed surface can shrink or swell at modest
+stretch cost, which is what :func:`volume_kept` measures against Tet-ARAP.
+
 Laplacian smoothness acts on the tet-vertex *offsets* d = rho'_c - rho_c with
 uniform (graph) weights over the tet edges::
 
@@ -35,8 +53,12 @@ weights can be negative, which would make the energy indefinite.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
+
+from .volumetric import signed_tet_volumes
 
 # Paper values (HOPG supplementary, loss weights).
 ARAP_WEIGHT = 5000.0
@@ -82,6 +104,65 @@ def tet_arap_energy(deformed: Tensor, rest: Tensor, tets: Tensor) -> Tensor:
     return (residual * residual).sum(dim=(-1, -2, -3)) / norm
 
 
+class SurfaceCells(NamedTuple):
+    """The one-ring cells of a triangle mesh as its unique edges [E, 2] (i < j) and their
+    clamped rest cotangent weights [E]; cell i is every edge with an endpoint i."""
+
+    edges: Tensor
+    weights: Tensor
+
+
+def surface_arap_cells(rest: Tensor, faces: Tensor) -> SurfaceCells:
+    """Cells of :func:`surface_arap_energy` from the rest surface [V, 3] and faces [F, 3], built once.
+
+    w_ij = (cot a + cot b) / 2 over the (one or two) faces sharing edge ij, clamped at zero.
+    """
+    corners = rest[faces]  # [F, 3, 3]
+    cots = []
+    for k in range(3):  # angle at corner k, opposite edge (k+1, k+2)
+        u = corners[:, (k + 1) % 3] - corners[:, k]
+        v = corners[:, (k + 2) % 3] - corners[:, k]
+        cots.append((u * v).sum(-1) / torch.linalg.cross(u, v, dim=-1).norm(dim=-1).clamp_min(1e-30))
+    pairs = torch.cat([faces[:, [1, 2]], faces[:, [2, 0]], faces[:, [0, 1]]])
+    pairs = torch.sort(pairs, dim=1).values
+    edges, inverse = torch.unique(pairs, dim=0, return_inverse=True)
+    weights = torch.zeros(edges.shape[0], dtype=rest.dtype, device=rest.device)
+    weights = weights.index_add(0, inverse, 0.5 * torch.cat(cots)).clamp_min(0.0)
+    return SurfaceCells(edges, weights)
+
+
+def surface_arap_energy(deformed: Tensor, rest: Tensor, faces_or_cells: Tensor | SurfaceCells) -> Tensor:
+    """Normalised cotangent-weighted surface ARAP over one-ring cells (module docstring).
+
+    deformed: [..., V, 3]; rest: [V, 3]; faces [F, 3] int64 or :func:`surface_arap_cells`
+    (pass the cells when called repeatedly). Returns [...] (>= 0; zero for rigid motions).
+    """
+    cells = faces_or_cells if isinstance(faces_or_cells, SurfaceCells) else surface_arap_cells(rest, faces_or_cells)
+    i, j = cells.edges[:, 0], cells.edges[:, 1]
+    w = cells.weights.to(deformed.dtype)
+    e_rest = (rest[j] - rest[i]).to(deformed.dtype)  # [E, 3]
+    e_def = deformed[..., j, :] - deformed[..., i, :]  # [..., E, 3]
+    with torch.no_grad():
+        outer = w[:, None, None] * e_def[..., :, None] * e_rest[:, None, :]  # w e' e^T, [..., E, 3, 3]
+        S = torch.zeros(deformed.shape[:-1] + (3, 3), dtype=deformed.dtype, device=deformed.device)
+        S = S.index_add(-3, i, outer).index_add(-3, j, outer)  # the sign of e cancels in e' e^T
+        R = best_rotations(S)  # [..., V, 3, 3]
+    # Edge ij sits in cell i and cell j; (e'_ji - R_j e_ji) = -(e'_ij - R_j e_ij), so one residual per end.
+    res_i = e_def - (R[..., i, :, :] @ e_rest[:, :, None])[..., 0]
+    res_j = e_def - (R[..., j, :, :] @ e_rest[:, :, None])[..., 0]
+    energy = (w * ((res_i * res_i).sum(-1) + (res_j * res_j).sum(-1))).sum(-1)
+    return energy / (2.0 * (w * (e_rest * e_rest).sum(-1)).sum())
+
+
+def volume_kept(deformed: Tensor, rest: Tensor, tets: Tensor) -> Tensor:
+    """Enclosed volume of the deformed tet mesh over the rest one. deformed: [..., N, 3]; rest: [N, 3] -> [...].
+
+    Signed volumes summed: by the divergence theorem the sum is the volume enclosed by the
+    boundary, so an inverted tet inside subtracts rather than counting twice.
+    """
+    return signed_tet_volumes(deformed, tets).sum(-1) / signed_tet_volumes(rest, tets).sum(-1)
+
+
 def tet_mesh_edges(tets: Tensor) -> Tensor:
     """Unique undirected edges [E, 2] (i < j) of a tet mesh [T, 4]."""
     e = TET_EDGES.to(tets.device)
@@ -114,5 +195,6 @@ def laplacian_energy(offsets: Tensor, edges: Tensor) -> Tensor:
 
 __all__ = [
     "ARAP_WEIGHT", "LAPLACIAN_WEIGHT", "TET_EDGES", "tet_edge_vectors", "best_rotations", "tet_arap_energy",
-    "tet_mesh_edges", "uniform_laplacian", "laplacian_energy",
+    "SurfaceCells", "surface_arap_cells", "surface_arap_energy", "volume_kept", "tet_mesh_edges",
+    "uniform_laplacian", "laplacian_energy",
 ]

@@ -35,14 +35,22 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from models.hand import hand_model
-from models.hand.arap import laplacian_energy, tet_arap_energy, tet_mesh_edges
+from models.hand.arap import (
+    SurfaceCells,
+    laplacian_energy,
+    surface_arap_cells,
+    surface_arap_energy,
+    tet_arap_energy,
+    tet_mesh_edges,
+    volume_kept,
+)
 from models.hand.lbs import axis_angle_to_matrix
 from models.hand.model import HandModel
 from models.hand.volumetric import (
@@ -60,6 +68,9 @@ from .fields import Splats, nearest_neighbour_spacing
 from .rigid import matrix_to_quat
 
 SIDES = ("left", "right")
+#: The ARAP regulariser: "tet" (HOPG's Tet-ARAP of rho'_c) or "surface" (the ablation: surface ARAP of M rho'_c).
+ArapKind = Literal["tet", "surface"]
+ARAP_KINDS = ("tet", "surface")
 HAND_LABELS = {"left": 1, "right": 2}
 #: Default initial albedo, linear RGB (a light skin tone).
 SKIN_ALBEDO = (0.8, 0.6, 0.5)
@@ -112,12 +123,14 @@ class HandSide(nn.Module):
     Parameters: ``hand_pose`` [F, 16, 3] and ``hand_transl`` [F, 3] (deltas on the initial
     values, zeros at init), ``volumetric.deformation_mlp`` (the pose MLP), ``log_scales``
     [G, 2], ``opacity_logit`` [G] and ``appearance``. Buffers: ``initial_pose``,
-    ``initial_transl``, the anchor layout and the tet edges.
+    ``initial_transl``, the anchor layout and the tet edges; with ``arap="surface"`` also the
+    embedded rest surface M rho_c and its ARAP cells, not persistent (they follow from the proxy),
+    so the state dict is the same for both kinds.
     """
 
     def __init__(self, hand: HandModel, proxy: TetProxy, pose: Tensor, transl: Tensor, appearance: str,
                  sh_degree: int | None, albedo: Tensor, scale_factor: float, opacity: float, per_face: int,
-                 with_vertices: bool, layout_seed: int, face_stride: int = 1) -> None:
+                 with_vertices: bool, layout_seed: int, face_stride: int = 1, arap: ArapKind = "tet") -> None:
         super().__init__()
         dt, dev = hand.v_template.dtype, hand.v_template.device
         self.side = hand.side
@@ -137,6 +150,14 @@ class HandSide(nn.Module):
         self.register_buffer("vertex_ids", layout.vertex_ids)
         self.register_buffer("vertex_ref_ids", layout.vertex_ref_ids)
         self.register_buffer("tet_edges", tet_mesh_edges(self.volumetric.tets))
+        self.arap = arap
+        if arap == "surface":
+            # M rho_c rather than the proxy's v_c: zero offsets must cost nothing (the embedding error is ~0.2 mm).
+            surface_rest = self.volumetric.embed(self.volumetric.tet_rest)
+            cells = surface_arap_cells(surface_rest.double(), hand.faces)  # cotangents of mm-sized faces in f64
+            self.register_buffer("surface_rest", surface_rest, persistent=False)
+            self.register_buffer("surface_edges", cells.edges, persistent=False)
+            self.register_buffer("surface_weights", cells.weights.to(dt), persistent=False)
         g = layout.num_anchors
         rest = torch.as_tensor(proxy.rest_surface, dtype=dt, device=dev)
         rest_means, _ = anchor_frames(rest, hand.faces, layout)
@@ -169,6 +190,13 @@ class HandSide(nn.Module):
     def forward(self, frames: Tensor) -> VolumetricOutput:
         return self.volumetric(None, self.pose(frames), self.transl(frames))
 
+    def arap_energy(self, out: VolumetricOutput) -> Tensor:
+        """Unweighted ARAP of the kind chosen at construction, per frame. [B]"""
+        if self.arap == "surface":
+            cells = SurfaceCells(self.surface_edges, self.surface_weights)
+            return surface_arap_energy(out.canonical_vertices, self.surface_rest, cells)
+        return tet_arap_energy(out.tet_vertices, self.volumetric.tet_rest, self.volumetric.tets)
+
 
 class HandField(nn.Module):
     """Gaussians of one or two hands over F frames, anchored on the volumetric hand (module docstring).
@@ -184,6 +212,8 @@ class HandField(nn.Module):
         opacity: Initial opacity.
         per_face, with_vertices, layout_seed: The anchor layout (:func:`anchor_layout`).
         face_stride: Keep every n-th face anchor (1: all); the initial sizes follow the spacing.
+        arap: The "arap" regulariser: "tet" (HOPG, Tet-ARAP of the tet vertices) or "surface"
+            (ablation: surface ARAP of the embedded canonical surface the Gaussians live on).
         cache_dir: Folder for the tet proxies (``canonical_tet_proxy``); None = in-process only.
         proxies: Ready tet proxies per side (skips ``canonical_tet_proxy``); must match the betas.
         hand_models: Hand models per side (default: the built-in hand of ``dtype``/``device``).
@@ -193,10 +223,12 @@ class HandField(nn.Module):
     def __init__(self, initial: Mapping[str, HandParameters | tuple], appearance: str = "decomposed",
                  sh_degree: int | None = None, albedo: Sequence[float] | Tensor | Mapping[str, Tensor] = SKIN_ALBEDO,
                  scale_factor: float = 0.7, opacity: float = 0.9, per_face: int = 1, with_vertices: bool = True,
-                 layout_seed: int = 0, face_stride: int = 1, cache_dir: str | Path | None = None,
+                 layout_seed: int = 0, face_stride: int = 1, arap: ArapKind = "tet", cache_dir: str | Path | None = None,
                  proxies: Mapping[str, TetProxy] | None = None, hand_models: Mapping[str, HandModel] | None = None,
                  dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> None:
         super().__init__()
+        if arap not in ARAP_KINDS:
+            raise ValueError(f"arap must be one of {ARAP_KINDS}, got {arap!r}")
         unknown = set(initial) - set(SIDES)
         if not initial or unknown:
             raise ValueError(f"initial must name sides among {SIDES}, got {sorted(initial)}")
@@ -221,7 +253,7 @@ class HandField(nn.Module):
             a = torch.as_tensor(a, dtype=dt, device=dev)
             frame_counts.add(pose.shape[0])
             hands[side] = HandSide(hand, proxy, pose.to(dev), transl.to(dev), appearance, sh_degree, a,
-                                   scale_factor, opacity, per_face, with_vertices, layout_seed, face_stride)
+                                   scale_factor, opacity, per_face, with_vertices, layout_seed, face_stride, arap)
         if len(frame_counts) != 1:
             raise ValueError(f"all hands need the same number of frames, got {sorted(frame_counts)}")
         self.hands = nn.ModuleDict(hands)
@@ -315,16 +347,26 @@ class HandField(nn.Module):
     # ---- regularisers ----------------------------------------------------------------------
     def regularisers(self, frames: Sequence[int] | Tensor | int | None = None,
                      posed: Mapping[str, VolumetricOutput] | None = None) -> dict[str, Tensor]:
-        """Unweighted "arap" (Tet-ARAP of rho'_c vs rho_c) and "laplacian" (of the MLP offsets, m^2),
-        each the mean over frames and sides. Scalars; the caller applies ARAP_WEIGHT / LAPLACIAN_WEIGHT."""
+        """Unweighted "arap" (Tet-ARAP of rho'_c vs rho_c, or surface ARAP of M rho'_c vs M rho_c with
+        ``arap="surface"``) and "laplacian" (of the MLP offsets, m^2), each the mean over frames and
+        sides. Scalars; the caller applies ARAP_WEIGHT / LAPLACIAN_WEIGHT."""
         if posed is None:
             posed = self.posed(frames)
         arap, lap = [], []
         for side in self.sides:
-            vh, out = self.hands[side].volumetric, posed[side]
-            arap.append(tet_arap_energy(out.tet_vertices, vh.tet_rest, vh.tets).mean())
-            lap.append(laplacian_energy(out.offsets, self.hands[side].tet_edges).mean())
+            h, out = self.hands[side], posed[side]
+            arap.append(h.arap_energy(out).mean())
+            lap.append(laplacian_energy(out.offsets, h.tet_edges).mean())
         return {"arap": torch.stack(arap).mean(), "laplacian": torch.stack(lap).mean()}
+
+    def volume_kept(self, frames: Sequence[int] | Tensor | int | None = None,
+                    posed: Mapping[str, VolumetricOutput] | None = None) -> dict[str, Tensor]:
+        """Per side, the canonical volume kept per frame: deformed tet volume (rho'_c, before LBS)
+        over the rest tet volume (rho_c). [B]; 1 = volume preserved (the ARAP ablation's measure)."""
+        if posed is None:
+            posed = self.posed(frames)
+        return {side: volume_kept(posed[side].tet_vertices, self.hands[side].volumetric.tet_rest,
+                                  self.hands[side].volumetric.tets) for side in self.sides}
 
     def temporal_smoothness(self, frames: Sequence[int] | Tensor | None = None,
                             posed: Mapping[str, VolumetricOutput] | None = None) -> Tensor:
@@ -359,4 +401,5 @@ class HandField(nn.Module):
         return out
 
 
-__all__ = ["HandField", "HandSide", "HandParameters", "hand_learning_rates", "HAND_LABELS", "SKIN_ALBEDO", "SIDES"]
+__all__ = ["HandField", "HandSide", "HandParameters", "hand_learning_rates", "HAND_LABELS", "SKIN_ALBEDO", "SIDES",
+           "ARAP_KINDS", "ArapKind"]
