@@ -36,12 +36,16 @@ def main() -> None:
     parser.add_argument("--holdout", type=float, default=0.3, help="share of pseudo-labelled captures held out")
     parser.add_argument("--pseudo-fraction", type=float, default=0.5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--lr", type=float, help="fine-tuning rate (default: settings retrain.lr, the paper's 1e-5; "
+                        "a tiny model trained from scratch at 1e-3 barely moves at 1e-5 in a CPU-sized run)")
     parser.add_argument("--quick", action="store_true", help="print only")
     args = parser.parse_args()
     work = args.home.resolve()
     os.environ["HOSTPG_HOME"] = str(work)
     os.environ["HOSTPG_RETRAIN__PSEUDO_VALIDATION_FRACTION"] = str(args.holdout)
     os.environ["HOSTPG_RETRAIN__PSEUDO_FRACTION"] = str(args.pseudo_fraction)
+    if args.lr is not None:
+        os.environ["HOSTPG_RETRAIN__LR"] = str(args.lr)
     from flows.pipeline import resolve_host_model
     from flows.retrain import PRIMARY, held_out, retrain_host
     from storage.capture_store import CaptureStore
