@@ -3,7 +3,8 @@ without HOPG pseudo-labels, scored on held-out captures against their ground tru
 
 Needs a data root with successful factory runs (their HOPG fits give the labels), e.g. the one
 ``benchmarks/batch.py --keep DIR`` leaves. Its successful synthetic captures are split by the
-retraining loop's stable hash (``--holdout`` of them held out, never trained on in either arm);
+retraining loop's stable hash (``--holdout`` of all its synthetic captures held out, with or
+without a run, never trained on in either arm);
 both arms fine-tune the same champion for the same steps with the same seed, one on synthetic
 captures only, one on the synthetic + pseudo-labelled mixture; then the champion and both
 candidates run HOST inference on the held-out captures (all views) and are scored against gt/
@@ -42,12 +43,16 @@ def main() -> None:
     args = parser.parse_args()
     work = args.home.resolve()
     os.environ["HOSTPG_HOME"] = str(work)
+    # the arms' candidates go to a registry of their own, never the factory's (and no SQLite writer
+    # is shared with a batch that may still be running in this data root)
+    os.environ["HOSTPG_MLFLOW_TRACKING_URI"] = f"sqlite:///{work / 'ablation-mlflow.db'}"
+    os.environ["PREFECT_HOME"] = str(work / "prefect-ablation")
     os.environ["HOSTPG_RETRAIN__PSEUDO_VALIDATION_FRACTION"] = str(args.holdout)
     os.environ["HOSTPG_RETRAIN__PSEUDO_FRACTION"] = str(args.pseudo_fraction)
     if args.lr is not None:
         os.environ["HOSTPG_RETRAIN__LR"] = str(args.lr)
     from flows.pipeline import resolve_host_model
-    from flows.retrain import PRIMARY, held_out, retrain_host
+    from flows.retrain import PRIMARY, SYNTH_TRAIN_PREFIX, SYNTH_VAL_PREFIX, held_out, retrain_host
     from storage.capture_store import CaptureStore
     from storage.settings import get_settings
     from tasks.host_evaluation import LABELS, evaluate_model
@@ -64,14 +69,17 @@ def main() -> None:
         shutil.rmtree(settings.home / "retrain" / name, ignore_errors=True)
         arms[arm] = retrain_host(steps=args.steps, use_pseudo=use_pseudo, promote=False, seed=args.seed, name=name)
     pseudo = arms["synthetic + pseudo-labels"]
-    held = sorted(cid for cid, _ in runs if held_out(cid, args.holdout))
-    trained = sorted(i.split("@")[0] for i in pseudo["pseudo_train"])
-    if not held:
-        sys.exit(f"no capture of {len(runs)} falls in the held-out share {args.holdout}; raise --holdout")
     store = CaptureStore(settings.captures_dir)
+    trained = sorted(i.split("@")[0] for i in pseudo["pseudo_train"])
+    # held out: every synthetic capture of the data root the loop's hash keeps out of training,
+    # with or without a run (scored against gt/ only; the loop's own synthetic captures excluded)
+    held = sorted(cid for cid in store.list() if held_out(cid, args.holdout) and store.open(cid).has_ground_truth
+                  and not cid.startswith((SYNTH_TRAIN_PREFIX, SYNTH_VAL_PREFIX)))
+    if not held:
+        sys.exit(f"no capture of {work} falls in the held-out share {args.holdout}; raise --holdout")
     models = {"champion (no fine-tuning)": champion.path,
               **{arm: Path(summary["candidate_path"]) for arm, summary in arms.items()}}
-    train_ids = [i.split("@")[0] for i in pseudo["pseudo_train"]] or held
+    train_ids = trained or held  # the trivial baselines' prior
     scores = {label: evaluate_model(path, store, held, train_ids, device=settings.torch_device)[1]
               for label, path in models.items()}
     rows = []
