@@ -106,16 +106,27 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--keep", type=Path, help="move the last batch's data root here instead of deleting it "
                         "(e.g. the pseudo-label ablation in benchmarks/retrain.py reuses its HOPG runs)")
+    parser.add_argument("--resume", type=Path, help="finish a batch in this existing data root (a kept or "
+                        "interrupted one): finished stages are skipped, HOPG jobs resume from their checkpoints; "
+                        "one worker count only, and its wall time covers this call alone")
     args = parser.parse_args()
     if args.quick:
         args.captures, args.steps = 2, 3
+    if args.resume is not None and len(args.workers) != 1:
+        parser.error("--resume runs one batch: give one --workers value")
     base = Path(tempfile.mkdtemp(prefix="hostpg-batch-bench-"))
     template = base / "template"
-    ids = synthesize(template, args.captures, args.views, args.frames, args.size)
+    if args.resume is None:
+        ids = synthesize(template, args.captures, args.views, args.frames, args.size)
+    else:
+        from storage.capture_store import CaptureStore
+
+        ids = sorted(c for c in CaptureStore(args.resume / "captures").list() if c.startswith("bench-"))
     rows, results = [], {}
     for workers in args.workers:
-        home = base / f"home-{workers}w"
-        shutil.copytree(template / "captures", home / "captures")
+        home = args.resume or base / f"home-{workers}w"
+        if args.resume is None:
+            shutil.copytree(template / "captures", home / "captures")
         summary = run_batch(home, ids, workers, args.steps)
         results[workers] = summary
         wall, compute = summary["measured_wall_s"], compute_seconds(summary)
@@ -162,7 +173,7 @@ def main() -> None:
     print(f"\n{size}\n{text}")
     if not args.quick:
         append_results(f"Factory batch: {size}", text)
-    if args.keep is not None:
+    if args.keep is not None and args.resume is None:
         shutil.rmtree(args.keep, ignore_errors=True)
         shutil.move(str(base / f"home-{args.workers[-1]}w"), str(args.keep))
         print(f"kept the data root of the {args.workers[-1]}-worker batch in {args.keep}", file=sys.stderr)
