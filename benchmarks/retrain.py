@@ -51,10 +51,13 @@ def main() -> None:
     os.environ["HOSTPG_RETRAIN__PSEUDO_FRACTION"] = str(args.pseudo_fraction)
     if args.lr is not None:
         os.environ["HOSTPG_RETRAIN__LR"] = str(args.lr)
+    from flows.runtime import configure
+    from storage.settings import get_settings
+
+    configure(get_settings())  # Prefect reads its log level and home at import: before the flows
     from flows.pipeline import resolve_host_model
     from flows.retrain import PRIMARY, SYNTH_TRAIN_PREFIX, SYNTH_VAL_PREFIX, held_out, retrain_host
     from storage.capture_store import CaptureStore
-    from storage.settings import get_settings
     from tasks.host_evaluation import LABELS, evaluate_model
     from tasks.pseudo_labels import successful_runs
 
