@@ -17,6 +17,14 @@ from pathlib import Path
 CHROMIUM = Path("/usr/bin/chromium")
 
 
+def load_every_image(page) -> None:
+    """Lazy thumbnails below the fold load only when scrolled to: make them eager and wait."""
+    page.wait_for_load_state("networkidle")
+    page.locator("img").evaluate_all("els => els.forEach(e => { e.loading = 'eager'; })")
+    page.wait_for_function("Array.from(document.images).every(i => i.complete)")
+    page.wait_for_load_state("networkidle")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--home", type=Path, required=True)
@@ -38,12 +46,12 @@ def main() -> None:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), args=["--no-sandbox"], headless=True)
         page = browser.new_page(viewport={"width": args.width, "height": 900})
         page.goto(f"{server.url}/batch/{args.batch}")
-        page.wait_for_load_state("networkidle")
+        load_every_image(page)
         page.screenshot(path=str(args.out), full_page=True)
         print(args.out)
         if args.detail:
             page.goto(f"{server.url}/batch/{args.batch}/capture/{args.detail}")
-            page.wait_for_load_state("networkidle")
+            load_every_image(page)
             out = args.detail_out or args.out.with_name(args.out.stem + "_detail.png")
             page.screenshot(path=str(out), full_page=True)
             print(out)
