@@ -98,7 +98,8 @@ JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < be
                "max_penetration_mm": "<= 1", "surface_accuracy_mm_median": "<= 2.35 (paper)"}
 
 
-def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False) -> tuple[list[list[str]], str]:
+def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
+             only: str | None = None) -> tuple[list[list[str]], str]:
     """Run the cpu-profile job (and its ablations) on a synthetic capture with two hands."""
     from dataclasses import replace
 
@@ -117,6 +118,8 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False) 
         cases += [("ablation: no offline collision phase", {"collisions": False}),
                   ("ablation: baseline colour model", {"appearance": "baseline"}),
                   ("ablation: surface ARAP (not tet)", {"arap": "surface"})]
+    if only:  # run the cases whose label contains this text (two processes can then share the cores)
+        cases = [c for c in cases if only in c[0]]
     rows = []
     for label, kw in cases:
         t0 = time.perf_counter()
@@ -141,6 +144,8 @@ def main() -> None:
     ap.add_argument("--ablations", action="store_true",
                     help="job without collisions, with the baseline colours and with surface ARAP")
     ap.add_argument("--only-ablations", action="store_true", help="with --ablations: skip the main job run")
+    ap.add_argument("--only", help="with --parts job: only the cases whose label contains this text, "
+                    "e.g. 'surface ARAP' or 'cpu profile'")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--views-per-frame", type=int, default=4)
@@ -192,7 +197,7 @@ def main() -> None:
                                "specular 0.58), 21 views (4 held out), 5 frames at 30 fps, 600 deg/s peak rotation, "
                                "tile backend on CPU.")
         if "job" in parts:
-            job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations)
+            job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
                       "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)"]
