@@ -147,19 +147,13 @@ def fine_tune_task(champion_path: str, train_items: list[LabelledCapture], pseud
 
 
 # ---- the flow ----------------------------------------------------------------------------------
-def _seeds(text: str) -> list[int]:
-    from tasks.host_training import parse_seeds
-
-    return parse_seeds(text)
-
-
 def synthetic_items(settings: Settings, seeds: str, prefix: str) -> list[LabelledCapture]:
     from storage.capture_store import CaptureStore
-    from tasks.host_training import SynthSpec, synthetic_captures
+    from tasks.host_training import SynthSpec, parse_seeds, synthetic_captures
 
     r = settings.retrain
     spec = SynthSpec(views=r.synthetic_views, frames=r.synthetic_frames, size=r.synthetic_size)
-    ids = synthetic_captures(CaptureStore(settings.captures_dir), _seeds(seeds), prefix, spec)
+    ids = synthetic_captures(CaptureStore(settings.captures_dir), parse_seeds(seeds), prefix, spec)
     return [LabelledCapture(cid) for cid in ids]
 
 
@@ -186,11 +180,14 @@ def retrain_host(steps: int | None = None, pseudo_fraction: float | None = None,
     name = name or time.strftime("retrain-%Y%m%dT%H%M%S")
     champion = resolve_host_model("champion", settings)
 
+    from models.host.data import SamplerConfig
+
+    window = SamplerConfig().frames  # a capture with fewer kept frames cannot give a training window
     labelled, skipped = [], {}
     if use_pseudo and fraction > 0:
         for cid, rid in successful_runs(settings):
             outcome = pseudo_label_task(cid, rid)
-            if outcome["ok"] and outcome.get("frames_kept", 0) >= 5:
+            if outcome["ok"] and outcome.get("frames_kept", 0) >= window:
                 labelled.append(outcome)
             else:
                 skipped[cid] = outcome.get("reason") or f"{outcome.get('frames_kept', 0)} frames passed the filter"
