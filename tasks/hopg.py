@@ -31,7 +31,7 @@ import trimesh
 from models.hand import hand_model
 from models.hand.collision import ReferenceSurface
 from models.hopg.fields import OBJECT_LABEL
-from models.hopg.fit import FitConfig, SceneFit
+from models.hopg.fit import STATE_VERSION as FIT_STATE_VERSION, FitConfig, SceneFit
 from models.hopg.hands import ARAP_KINDS, ArapKind, HandField
 from models.hopg.losses import LossWeights, psnr, ssim
 from models.hopg.ply import save_object_field
@@ -175,7 +175,8 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
         where = f"capture {cid!r} run {target_run.run_id!r}"
         inputs = inputs_from_run(capture, target_run.read_stage(TRACK_STAGE),
                                  host_run.read_stage(HOST_STAGE) if host_run else None, where, prof.max_size)
-    options = {"weights": asdict(weights or LossWeights()), "appearance": appearance, "collisions": collisions,
+    options = {"fit_state": FIT_STATE_VERSION, "weights": asdict(weights or LossWeights()), "appearance": appearance,
+               "collisions": collisions,
                "source_attrs": inputs.source_attrs, "track_run": target_run.run_id if target_run else None}
     if arap != "tet":  # only then: the hashes of existing (tet) jobs stay valid
         options["arap"] = arap

@@ -111,6 +111,19 @@ def test_job_resumes_exactly_from_its_checkpoint(stores, cache, job) -> None:
         np.testing.assert_array_equal(a[name][:], b[name][:], err_msg=name)  # bit for bit
 
 
+def test_checkpoint_of_an_older_layout_is_refused_with_its_version(stores, cache) -> None:
+    first = _run(stores, cache, seed=11, stop_after=1, collisions=False)
+    ckpt = Path(first["checkpoint"])
+    state = torch.load(ckpt, weights_only=True)
+    del state["version"]  # what a checkpoint written before the per-frame optimiser looks like
+    torch.save(state, ckpt)
+    with pytest.raises(ValueError, match=r"checkpoint layout version 1, this code writes 2"):
+        _run(stores, cache, seed=11, collisions=False)
+    run = stores[1].open_run("cap", first["run_id"])
+    assert run.stage_states[HOPG_STAGE] == "failed"
+    ckpt.unlink()
+
+
 def test_job_without_tracking_outputs_names_the_missing_stage(stores, cache) -> None:
     with pytest.raises(HopgInputError, match=r"capture 'cap'.*track/"):
         run_hopg("cap", stores[1], stores[0], profile=PROFILE, cache_dir=cache)

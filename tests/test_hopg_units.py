@@ -6,7 +6,9 @@ import math
 from pathlib import Path
 
 import pytest
+import numpy as np
 import torch
+from torch import nn
 
 from models.hopg.appearance import DecomposedAppearance, SHColourAppearance, ShadingInputs, reflect
 from models.hopg.fields import BackgroundField, ObjectField
@@ -171,3 +173,13 @@ def test_temporal_batches_are_five_consecutive_frames() -> None:
         seen.add(b[0])
     assert len(seen) > 3
     assert TemporalBatches(3, 5).sample() == [0, 1, 2]
+
+
+def test_temporal_batches_cover_every_frame_evenly_and_resume_from_their_position() -> None:
+    batches = TemporalBatches(30, 5, seed=3)
+    drawn = [batches.sample() for _ in range(300)]
+    counts = np.bincount(np.concatenate(drawn), minlength=30)
+    assert counts.min() >= 0.8 * 300 * 5 / 30, counts  # uniform starts: the end frames ~1/26 of that
+    resumed = TemporalBatches(30, 5, seed=3)
+    resumed.position = 123
+    assert [resumed.sample() for _ in range(5)] == drawn[123:128]

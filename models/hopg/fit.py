@@ -37,6 +37,10 @@ from .render import Backend
 from .scene import camera_centres, render_frame
 
 
+STATE_VERSION = 2
+"""Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position)."""
+
+
 @dataclass
 class FitConfig:
     """Settings of :class:`SceneFit` / :func:`fit_scene`."""
@@ -315,9 +319,9 @@ class SceneFit:
     # ---- checkpoints -----------------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything needed to continue exactly: fields, optimiser, samplers, history (tensors)."""
-        return {"modules": {k: m.state_dict() for k, m in self.modules().items()},
+        return {"version": STATE_VERSION, "modules": {k: m.state_dict() for k, m in self.modules().items()},
                 "optimizer": self.opt.state_dict(), "base_lrs": dict(self.base_lrs),
-                "batches_rng": self.batches._gen.get_state(), "view_rng": self.view_gen.get_state(),
+                "batches_position": self.batches.position, "view_rng": self.view_gen.get_state(),
                 "step": self.step_index, "losses": torch.tensor(self.losses, dtype=torch.float64),
                 "step_seconds": torch.tensor(self.step_seconds, dtype=torch.float64), "pruned": self.pruned,
                 "collisions": [{k: float(v) for k, v in c.items()} for c in self.collisions]}
@@ -332,11 +336,14 @@ class SceneFit:
             module.load_state_dict(fields[name])
 
     def load_state_dict(self, state: dict) -> None:
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"checkpoint layout version {state.get('version', 1)}, this code writes {STATE_VERSION}: "
+                             "it cannot be resumed exactly (delete it to start the fit again)")
         self.load_fields(state["modules"])
         self.opt = self._make_optimizer()
         self.opt.load_state_dict(state["optimizer"])
         self.base_lrs = dict(state["base_lrs"])
-        self.batches._gen.set_state(state["batches_rng"])
+        self.batches.position = int(state["batches_position"])
         self.view_gen.set_state(state["view_rng"])
         self.step_index = int(state["step"])
         self.losses = state["losses"].tolist()
@@ -401,4 +408,4 @@ def photometric_loss(pred: Tensor, target: Tensor, weights: LossWeights, lpips_l
     return loss
 
 
-__all__ = ["FitConfig", "FitResult", "SceneFit", "fit_scene", "photometric_loss"]
+__all__ = ["STATE_VERSION", "FitConfig", "FitResult", "SceneFit", "fit_scene", "photometric_loss"]

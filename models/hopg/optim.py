@@ -51,26 +51,45 @@ def build_optimizer(modules: dict[str, nn.Module], rates: dict[str, float] | Non
 
 @dataclass
 class TemporalBatches:
-    """Random windows of ``size`` consecutive frames (the paper's N_b = 5).
+    """Windows of ``size`` consecutive frames (the paper's N_b = 5), in epochs that tile the sequence.
 
-    Sequences shorter than ``size`` give the whole sequence every time.
+    Each epoch lays windows end to end from a random offset (the partial ones at the ends
+    clamped into the sequence) and visits them in random order: every frame is in one window of
+    every epoch (frames near the ends in up to two). Uniformly random window starts would put an
+    end frame in only one of ``n_frames - size + 1`` windows, and its pose would barely be optimised.
+    Sequences shorter than ``size`` give the whole sequence every time. The order depends only
+    on ``seed`` and ``position`` (batches drawn so far), which is all a checkpoint keeps.
     """
 
     n_frames: int
     size: int = 5
     seed: int = 0
-    _gen: torch.Generator = field(init=False, repr=False)
+    position: int = 0
+    _epoch: tuple[int, int, list[int]] = field(init=False, repr=False, default=(-1, 0, []))
 
     def __post_init__(self) -> None:
         if self.n_frames <= 0:
             raise ValueError(f"n_frames must be positive, got {self.n_frames}")
-        self._gen = torch.Generator().manual_seed(self.seed)
+
+    def _starts(self, epoch: int) -> list[int]:
+        size = min(self.size, self.n_frames)
+        gen = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        offset = int(torch.randint(0, size, (1,), generator=gen))
+        starts = sorted({min(max(s, 0), self.n_frames - size) for s in range(offset - size, self.n_frames, size)})
+        return [starts[int(i)] for i in torch.randperm(len(starts), generator=gen)]
 
     def sample(self) -> list[int]:
         """Frame ids of the next batch, ascending and consecutive."""
-        size = min(self.size, self.n_frames)
-        start = int(torch.randint(0, self.n_frames - size + 1, (1,), generator=self._gen))
-        return list(range(start, start + size))
+        epoch, first, starts = self._epoch
+        if epoch < 0 or self.position < first:  # fresh, or rewound by a checkpoint load
+            epoch, first, starts = 0, 0, self._starts(0)
+        while self.position >= first + len(starts):
+            epoch, first = epoch + 1, first + len(starts)
+            starts = self._starts(epoch)
+        self._epoch = (epoch, first, starts)
+        start = starts[self.position - first]
+        self.position += 1
+        return list(range(start, start + min(self.size, self.n_frames)))
 
 
 def sample_views(views: list[int], count: int, generator: torch.Generator) -> list[int]:
