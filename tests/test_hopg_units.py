@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from models.hopg.appearance import DecomposedAppearance, SHColourAppearance, ShadingInputs, reflect
+from models.hopg.evaluate import common_pose_offset, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
 from models.hopg.losses import (dssim_loss, depth_normals, lpips_status, normal_depth_consistency,
                                 pose_smoothness, ssim)
@@ -183,3 +184,16 @@ def test_temporal_batches_cover_every_frame_evenly_and_resume_from_their_positio
     resumed = TemporalBatches(30, 5, seed=3)
     resumed.position = 123
     assert [resumed.sample() for _ in range(5)] == drawn[123:128]
+
+
+def test_common_pose_offset_recovers_a_shared_offset_and_leaves_the_rest() -> None:
+    rng = np.random.default_rng(0)
+    truth = se3_exp(torch.as_tensor(rng.normal(size=(8, 6)), dtype=F64)).numpy()
+    G = se3_exp(torch.tensor([0.02, -0.01, 0.03, 0.002, -0.001, 0.003], dtype=F64)).numpy()
+    noise = se3_exp(torch.as_tensor(rng.normal(scale=1e-3, size=(8, 6)), dtype=F64)).numpy()
+    estimated = truth @ G @ noise
+    found = common_pose_offset(estimated, truth)
+    np.testing.assert_allclose(found, G, atol=2e-3)
+    rot, trans = pose_errors(estimated @ np.linalg.inv(found), truth)
+    rot0, trans0 = pose_errors(estimated, truth)
+    assert np.median(rot) < 0.15 * np.median(rot0) and np.median(trans) < 0.5 * np.median(trans0)

@@ -23,6 +23,25 @@ def pose_errors(estimated: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, n
     return np.degrees(np.arccos(cos)), 1000 * np.linalg.norm(estimated[:, :3, 3] - truth[:, :3, 3], axis=1)
 
 
+def common_pose_offset(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The one rigid offset G (object frame) with ``estimated_f ~ truth_f @ G`` for all frames.
+
+    A template-free fit cannot tell an offset shared by every frame from a canonical model (its
+    texture) shifted the other way, so this is the part of the pose error no photometric loss
+    sees; ``pose_errors(estimated @ inv(G), truth)`` is what is left (as ATE after alignment).
+    Rotation: the chordal mean of the per-frame offsets; translation: their mean.
+
+    Args:
+        estimated, truth: object_to_world poses. [F, 4, 4]
+    """
+    offsets = np.linalg.inv(truth) @ estimated
+    U, _, Vt = np.linalg.svd(offsets[:, :3, :3].mean(0))
+    G = np.eye(4)
+    G[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    G[:3, 3] = offsets[:, :3, 3].mean(0)
+    return G
+
+
 @torch.no_grad()
 def heldout_psnr(obj: ObjectField, background: BackgroundField | None, images: Tensor, world_to_cam: Tensor,
                  K: Tensor, views: list[int], backend: Backend = "auto") -> float:
