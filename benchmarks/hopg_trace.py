@@ -48,11 +48,7 @@ def trace(root: Path, case: str, size: int, frames: int, steps: int, every: int,
     held_out = evenly_spaced_views(capture.n_views, profile.held_out_views)
     train = [v for v in range(capture.n_views) if v not in held_out]
     inputs = inputs_from_gt_noise(capture, noise, profile.max_size, train)
-    fit = build_fit(inputs, profile, 0, None, "decomposed", True, train)
-    if rates:
-        fit.config.learning_rates.update(rates)
-        fit.opt = fit._make_optimizer()
-        fit.base_lrs = {g["name"]: g["lr"] for g in fit.opt.param_groups}
+    fit = build_fit(inputs, profile, 0, None, "decomposed", True, train, learning_rates=rates)
     truth = np.asarray(capture.group["gt"]["object_to_world"][:], np.float64)
     rows, t0 = [], time.perf_counter()
     while True:

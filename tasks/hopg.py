@@ -176,8 +176,7 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
         inputs = inputs_from_run(capture, target_run.read_stage(TRACK_STAGE),
                                  host_run.read_stage(HOST_STAGE) if host_run else None, where, prof.max_size)
     options = {"fit_state": FIT_STATE_VERSION, "weights": asdict(weights or LossWeights()), "appearance": appearance,
-               "collisions": collisions,
-               "source_attrs": inputs.source_attrs, "track_run": target_run.run_id if target_run else None}
+               "collisions": collisions, "source_attrs": inputs.source_attrs, "track_run": target_run.run_id if target_run else None}
     if arap != "tet":  # only then: the hashes of existing (tet) jobs stay valid
         options["arap"] = arap
     config_hash = job_hash(capture, prof, seed, inputs.source, options)
@@ -203,10 +202,11 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
 
 def build_fit(inputs: HopgInputs, prof: HopgProfile, seed: int, weights: LossWeights | None, appearance: str,
               collisions: bool, train: list[int], device: str = "cpu", cache_dir: Path | None = None,
-              arap: ArapKind = "tet") -> SceneFit:
+              arap: ArapKind = "tet", learning_rates: dict[str, float] | None = None) -> SceneFit:
     """The SceneFit of a job's inputs (hands anchored on the tet proxies of their shapes, with
-    the ``arap`` regulariser of :class:`~models.hopg.hands.HandField`)."""
-    cfg = prof.fit_config(seed, weights, appearance)
+    the ``arap`` regulariser of :class:`~models.hopg.hands.HandField`); ``learning_rates``
+    overrides the default rates (benchmarks)."""
+    cfg = replace(prof.fit_config(seed, weights, appearance), learning_rates=dict(learning_rates or {}))
     if not collisions:
         cfg = replace(cfg, collision_every=0, collision_self=False, weights=replace(cfg.weights, collision=0.0))
     hands = None

@@ -115,7 +115,7 @@ def test_checkpoint_of_an_older_layout_is_refused_with_its_version(stores, cache
     first = _run(stores, cache, seed=11, stop_after=1, collisions=False)
     ckpt = Path(first["checkpoint"])
     state = torch.load(ckpt, weights_only=True)
-    del state["version"]  # what a checkpoint written before the per-frame optimiser looks like
+    del state["version"]  # what a checkpoint written before the epoch batch sampler looks like
     torch.save(state, ckpt)
     with pytest.raises(ValueError, match=r"checkpoint layout version 1, this code writes 2"):
         _run(stores, cache, seed=11, collisions=False)

@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import pytest
 import numpy as np
+import pytest
 import torch
-from torch import nn
 
 from models.hopg.appearance import DecomposedAppearance, SHColourAppearance, ShadingInputs, reflect
 from models.hopg.evaluate import common_pose_offset, pose_errors
