@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from models.hopg.fields import BackgroundField, ObjectField
@@ -62,3 +64,51 @@ def test_backdrop_equals_joint_rendering_in_every_map_and_gradient() -> None:
     # Backdrops are built once per camera and reused.
     render_frame(obj, bg_fast, 0, w2c[:2], K[:2], SIZE, SIZE, backend="tile")
     assert len(bg_fast._backdrops) == 3
+
+
+def _sky(world_to_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """A smooth backdrop at infinity: linear colour by ray direction (brighter upwards). [V, S, S, 3]"""
+    ys, xs = torch.meshgrid(torch.arange(SIZE, dtype=torch.float32), torch.arange(SIZE, dtype=torch.float32), indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], -1)
+    rays = torch.einsum("vij,hwj->vhwi", torch.linalg.inv(K), pix)
+    dirs = torch.einsum("vji,vhwj->vhwi", world_to_cam[:, :3, :3], rays)
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True)
+    return (0.45 + 0.3 * dirs[..., 2:3] + 0.1 * dirs[..., :1]).expand(-1, -1, -1, 3) * torch.tensor([1.0, 0.9, 0.8])
+
+
+def test_background_smoothness_fills_in_the_sphere_no_training_view_sees() -> None:
+    # Six level cameras; training pixels are the lower halves only, so no pixel shows the upper
+    # sphere, and the upper halves (the held-out pixels) need the prior.
+    K, w2c = ring_cameras(6, SIZE, radius=0.6)
+    target = _sky(w2c, K)
+    seen = torch.zeros(SIZE, SIZE, dtype=torch.bool)
+    seen[SIZE // 2 + 2:] = True
+    unseen = torch.zeros_like(seen)
+    unseen[: SIZE // 2 - 2] = True
+    errors = {}
+    for weight in (0.0, 0.1):
+        bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=600)
+        opt = torch.optim.Adam(bg.parameters(), lr=0.05)
+        for _ in range(150):
+            opt.zero_grad()
+            colour = bg.backdrop(w2c, K, SIZE, SIZE)[..., :3]
+            loss = (colour - target).abs()[:, seen].mean() + weight * bg.smoothness()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            colour = bg.backdrop(w2c, K, SIZE, SIZE)[..., :3]
+            errors[weight] = float(((colour - target) ** 2)[:, unseen].mean())
+            assert float((colour - target).abs()[:, seen].mean()) < 0.02  # the seen half is fitted either way
+    assert errors[0.1] < 0.25 * errors[0.0], errors  # measured: 0.0021 vs 0.0146
+
+
+def test_background_smoothness_is_zero_for_one_colour_and_ties_neighbours_only() -> None:
+    bg = BackgroundField(torch.zeros(3), radius=5.0, count=300)
+    assert float(bg.smoothness()) == 0.0
+    assert bg.neighbours.shape == (300, 6) and "neighbours" not in bg.state_dict()
+    dirs = bg.means / 5.0
+    angles = torch.acos((dirs[:, None] * dirs[bg.neighbours]).sum(-1).clamp(-1, 1))
+    assert float(angles.max()) < 3 * math.sqrt(4 * math.pi / 300)  # a few spacings at most
+    with torch.no_grad():
+        bg.colour_logit[0] += 2.0
+    assert float(bg.smoothness()) > 0.0

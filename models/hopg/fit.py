@@ -7,6 +7,7 @@ random subset of the training views and minimises (supplementary B.2)::
 
     L1 + 0.2 D-SSIM (+ 2 LPIPS) + 1 L_normal + 10 (L_smooth,object + L_smooth,hands)
        + 5000 L_arap + 20000 L_laplacian (+ w_collision L_collision, online)
+       + 0.1 L_background-smoothness (ours: the sphere's colours, see BackgroundField.smoothness)
 
 with per-parameter Adam rates. Every ``collision_every`` steps (and once at the end) an offline
 phase moves only the hand poses out of the object (``resolve_collisions``), as in the paper.
@@ -244,6 +245,10 @@ class SceneFit:
                                                 self.obj.means.detach())
             smooth.backward()
             total += float(smooth.detach())
+        if w.background_smooth > 0 and self.background is not None:
+            bg_smooth = w.background_smooth * self.background.smoothness()
+            bg_smooth.backward()
+            total += float(bg_smooth.detach())
         if self.step_index < cfg.pose_warmup_steps:
             held = [self.obj.pose_rotation, self.obj.pose_translation]
             if self.hands is not None:

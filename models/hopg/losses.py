@@ -27,6 +27,9 @@ class LossWeights:
     normal: float = 1.0
     smooth: float = 10.0
     """Temporal smoothness of the object's and the hands' motion (both in metres^2)."""
+    background_smooth: float = 0.1
+    """Colour smoothness of the background sphere (:meth:`BackgroundField.smoothness`, linear
+    colour^2): fills in the parts of the sphere no training view sees."""
     arap: float = ARAP_WEIGHT
     laplacian: float = LAPLACIAN_WEIGHT
     collision: float = 0.0
