@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.hopg.evaluate import albedo_psnr, heldout_psnr, pose_errors
+from models.hopg.evaluate import albedo_psnr, error_by_region, heldout_psnr, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
 from models.hopg.figures import save_panels, scene_panels
 from models.hopg.fit import FitConfig, SceneFit, photometric_loss
@@ -85,12 +85,23 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
     w2c, K = t(problem.world_to_cam), t(problem.K)
     rot, trans = pose_errors(res.poses, problem.gt_poses)
-    return {"rot": float(np.median(rot)), "trans": float(np.median(trans)),
+    with torch.no_grad():
+        pred = torch.stack([render_frame(res.object_field, res.background, f, w2c[HELD_OUT], K[HELD_OUT],
+                                         problem.images.shape[3], problem.images.shape[2]).image.clamp(0, 1)
+                            for f in range(len(problem.images))])
+    labels = 3 * torch.as_tensor(problem.object_mask[:, HELD_OUT]).long()
+    regions = error_by_region(pred, t(problem.images[:, HELD_OUT]) / 255.0, labels)
+    return {"rot": float(np.median(rot)), "trans": float(np.median(trans)), "regions": format_regions(regions),
             "psnr": heldout_psnr(res.object_field, res.background, t(problem.images) / 255.0, w2c, K, HELD_OUT),
             "albedo": albedo_psnr(res.object_field, t(problem.albedo), torch.as_tensor(problem.object_mask),
                                   w2c, K, HELD_OUT),
             "seconds": seconds, "lpips": res.lpips, "pruned": res.pruned,
             "panels": scene_panels(fit, 2, HELD_OUT[1], problem.albedo[2, HELD_OUT[1]])}
+
+
+def format_regions(regions: dict[str, dict[str, float]]) -> str:
+    """``region PSNR (share of the error)`` for each region of ``error_by_region``."""
+    return ", ".join(f"{name} {r['psnr_db']:.1f} ({100 * r['error_share']:.0f} %)" for name, r in regions.items())
 
 
 JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < before / 2",
@@ -129,9 +140,11 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
                      f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}",
                      f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m.get('max_penetration_mm', float('nan')):.2f}",
                      f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}",
-                     f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}"])
+                     f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}",
+                     format_regions({r: {"psnr_db": m[f"heldout_psnr_db_{r}"], "error_share": m[f"heldout_error_share_{r}"]}
+                                     for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m})])
     rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
-                 "tet closer to 100 than surface"])
+                 "tet closer to 100 than surface", ""])
     note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed 5; 4 held-out views; "
             f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
     return rows, note
@@ -167,22 +180,22 @@ def main() -> None:
             build_s, step_s = time_full_step(step_problem, train, args.step_reps)
             _, joint_s = time_full_step(step_problem, train, 1, learn_scales=True)
             label = f"one HOPG step, 5 frames x 17 views, {step_size}px, {args.points} obj + 2000 bg splats"
-            rows.append([f"{label}, background jointly rendered (before)", f"{joint_s:.1f} s", "", "", "", ""])
+            rows.append([f"{label}, background jointly rendered (before)", f"{joint_s:.1f} s", "", "", "", "", ""])
             rows.append([f"{label}, static backdrop (built once: {build_s:.1f} s)",
-                         f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", ""])
+                         f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", "", ""])
         if "fit" in parts:
             problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points)
             r0, t0 = pose_errors(problem.init_poses, problem.gt_poses)
-            rows.append(["initial poses", "", f"{np.median(r0):.2f}", f"{np.median(t0):.2f}", "", ""])
+            rows.append(["initial poses", "", f"{np.median(r0):.2f}", f"{np.median(t0):.2f}", "", "", ""])
             panels = []
             for appearance in ("decomposed", "baseline"):
                 fig = fit_figures(problem, train, appearance, args.steps, args.views_per_frame)
                 panels.append(fig["panels"])
                 rows.append([f"fit {appearance}, {args.size}px, {args.steps} steps x 5 frames x {args.views_per_frame} views",
                              f"{fig['seconds']:.0f} s", f"{fig['rot']:.2f}", f"{fig['trans']:.2f}", f"{fig['psnr']:.2f}",
-                             f"{fig['albedo']['aligned']:.2f} ({fig['albedo']['raw']:.2f} raw)"])
+                             f"{fig['albedo']['aligned']:.2f} ({fig['albedo']['raw']:.2f} raw)", fig["regions"]])
                 lpips_note = fig["lpips"]
-            rows.append(["target (issue 6)", "", "<= 0.5", "<= 1", ">= 30", "decomposed > baseline"])
+            rows.append(["target (issue 6)", "", "<= 0.5", "<= 1", ">= 30", "decomposed > baseline", ""])
             if not args.quick:  # held-out view 5, frame 2: decomposed (top) and baseline (bottom)
                 print(save_panels(panels, Path(__file__).resolve().parents[1] / "docs" / "hopg_rigid_fit.png"))
         if rows:
@@ -200,7 +213,8 @@ def main() -> None:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
-                      "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)"]
+                      "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)",
+                      "held-out PSNR by region, dB (share of the error)"]
             table = markdown_table(header, job)
             print(table)
             print(note)

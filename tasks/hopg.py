@@ -30,6 +30,7 @@ import trimesh
 
 from models.hand import hand_model
 from models.hand.collision import ReferenceSurface
+from models.hopg.evaluate import error_by_region
 from models.hopg.fields import OBJECT_LABEL
 from models.hopg.fit import STATE_VERSION as FIT_STATE_VERSION, FitConfig, SceneFit
 from models.hopg.hands import ARAP_KINDS, ArapKind, HandField
@@ -299,6 +300,11 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
         pred, target = torch.cat(preds), torch.cat(targets)
         metrics["heldout_psnr_db"] = psnr(pred, target)
         metrics["heldout_ssim"] = float(ssim(pred, target))
+        if capture.has_ground_truth and capture.height == fit.height:  # where the held-out error lies
+            labels = torch.as_tensor(capture.ground_truth_block("masks", 0, F, held_out))
+            for region, r in error_by_region(pred.cpu(), target.cpu(), labels).items():
+                metrics[f"heldout_psnr_db_{region}"] = r["psnr_db"]
+                metrics[f"heldout_error_share_{region}"] = r["error_share"]
     poses = fit.obj.poses().double().cpu().numpy()
     metrics["object_jitter_mm"] = float(1000 * np.linalg.norm(np.diff(poses[:, :3, 3], 2, axis=0), axis=1).mean()) if F > 2 else 0.0
     if fit.hands is not None:

@@ -196,3 +196,22 @@ def test_common_pose_offset_recovers_a_shared_offset_and_leaves_the_rest() -> No
     rot, trans = pose_errors(estimated @ np.linalg.inv(found), truth)
     rot0, trans0 = pose_errors(estimated, truth)
     assert np.median(rot) < 0.15 * np.median(rot0) and np.median(trans) < 0.5 * np.median(trans0)
+
+
+def test_error_by_region_splits_the_error_by_class_and_keeps_boundaries_apart() -> None:
+    from models.hopg.evaluate import error_by_region
+
+    labels = torch.zeros(2, 20, 20, dtype=torch.int64)
+    labels[:, 5:15, 5:15] = 3  # an object square
+    labels[:, 8:12, 2:8] = 1  # a hand overlapping its left side
+    target = torch.full((2, 20, 20, 3), 0.5)
+    pred = target.clone()
+    pred[labels == 3] += 0.1  # only object pixels are wrong
+    out = error_by_region(pred, target, labels)
+    assert set(out) == {"background", "hands", "object", "edges"}
+    assert out["background"]["error_share"] == 0.0 and out["hands"]["error_share"] == 0.0
+    assert out["object"]["psnr_db"] == pytest.approx(20.0, abs=1e-4)  # 10 log10(1 / 0.01)
+    assert out["object"]["error_share"] + out["edges"]["error_share"] == pytest.approx(1.0)
+    assert sum(r["pixel_share"] for r in out.values()) == pytest.approx(1.0)
+    # Object pixels away from every boundary: rows/cols 6-13 (64), less the 6 x 3 beside the hand.
+    assert out["object"]["pixel_share"] == pytest.approx(46 / 400)

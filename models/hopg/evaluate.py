@@ -42,6 +42,40 @@ def common_pose_offset(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return G
 
 
+REGIONS = {"background": (0,), "hands": (1, 2), "object": (3,)}
+"""Ground-truth classes of each region (the capture's mask ids)."""
+
+
+@torch.no_grad()
+def error_by_region(pred: Tensor, target: Tensor, labels: Tensor) -> dict[str, dict[str, float]]:
+    """Where the squared error of rendered images lies: per region, its PSNR, its share of the
+    total error and its share of the pixels. Pixels on a class boundary (a 3x3 neighbour of
+    another class) form their own region, "edges", so blur at silhouettes is not charged to
+    the background or the object.
+
+    Args:
+        pred, target: Images in [0, 1]. [..., H, W, 3]
+        labels: Ground-truth class per pixel (0 background, 1/2 hands, 3 object). [..., H, W]
+    """
+    err = ((pred - target) ** 2).mean(-1).flatten(0, -3)
+    lab = labels.to(torch.float32).reshape(err.shape)[:, None]
+    hi = torch.nn.functional.max_pool2d(lab, 3, 1, 1)[:, 0]
+    lo = -torch.nn.functional.max_pool2d(-lab, 3, 1, 1)[:, 0]
+    edges = hi != lo
+    lab = lab[:, 0]
+    total = err.sum().clamp_min(1e-20)
+    regions = {name: torch.isin(lab, torch.tensor(ids, dtype=lab.dtype, device=lab.device)) & ~edges
+               for name, ids in REGIONS.items()}
+    regions["edges"] = edges
+    out = {}
+    for name, m in regions.items():
+        if m.any():
+            mse = err[m].mean()
+            out[name] = {"psnr_db": float(-10 * torch.log10(mse.clamp_min(1e-12))),
+                         "error_share": float(err[m].sum() / total), "pixel_share": float(m.float().mean())}
+    return out
+
+
 @torch.no_grad()
 def heldout_psnr(obj: ObjectField, background: BackgroundField | None, images: Tensor, world_to_cam: Tensor,
                  K: Tensor, views: list[int], backend: Backend = "auto") -> float:
