@@ -80,3 +80,26 @@ def test_decomposed_albedo_is_no_worse_than_baseline_colours_and_light_is_learne
     assert scores["decomposed"]["aligned"] > scores["baseline"]["aligned"] - 0.5, scores
     env = fits["decomposed"].object_field.appearance.environment.detach()
     assert env[1:].abs().max() > 0.2  # directional light picked up (initially a constant)
+
+
+def test_the_normal_term_shapes_the_splats_but_does_not_move_the_object_poses(problem) -> None:
+    # With only the normal-depth term on, a step changes the splats' shape; the poses stay unless
+    # the term is allowed to move them (then they do, so the check can fail).
+    from dataclasses import replace
+
+    from models.hopg.fit import SceneFit
+    from models.hopg.losses import LossWeights
+
+    weights = LossWeights(l1=0.0, dssim=0.0, smooth=0.0, background_smooth=0.0, normal=1.0)
+    cfg = FitConfig(steps=4, views_per_frame=2, weights=weights, background_splats=0, pose_warmup_steps=0,
+                    prune_every=0, backend="tile")
+    moved = {}
+    for allowed in (False, True):
+        fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+                       problem.normals, problem.colours, TRAIN, replace(cfg, normal_moves_object_poses=allowed))
+        quats = fit.obj.quats.detach().clone()
+        fit.run(2)
+        moved[allowed] = (float(fit.obj.pose_rotation.abs().max()), float(fit.obj.pose_translation.abs().max()),
+                          float((fit.obj.quats.detach() - quats).abs().max()))
+    assert moved[False][0] == 0.0 and moved[False][1] == 0.0 and moved[False][2] > 1e-4, moved
+    assert moved[True][0] > 1e-4 and moved[True][1] > 1e-5, moved
