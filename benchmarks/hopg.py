@@ -200,7 +200,7 @@ def main() -> None:
                 print(save_panels(panels, Path(__file__).resolve().parents[1] / "docs" / "hopg_rigid_fit.png"))
         if rows:
             header = ["case", "time", "median rot err (deg)", "median trans err (mm)", "held-out PSNR (dB)",
-                      "albedo PSNR, scale-aligned (dB)"]
+                      "albedo PSNR, scale-aligned (dB)", "held-out PSNR by region, dB (share of the error)"]
             table = markdown_table(header, rows)
             print(table)
             print(lpips_note)
