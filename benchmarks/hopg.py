@@ -29,11 +29,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.hopg.evaluate import albedo_psnr, error_by_region, heldout_psnr, pose_errors
+from models.hopg.evaluate import albedo_psnr, error_by_region, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
 from models.hopg.figures import save_panels, scene_panels
 from models.hopg.fit import FitConfig, SceneFit, photometric_loss
-from models.hopg.losses import LossWeights, normal_depth_consistency, pose_smoothness
+from models.hopg.losses import LossWeights, normal_depth_consistency, pose_smoothness, psnr
 from models.hopg.optim import build_optimizer
 from models.hopg.scene import camera_centres, render_frame
 from results import append_results, markdown_table
@@ -90,9 +90,10 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
                                          problem.images.shape[3], problem.images.shape[2]).image.clamp(0, 1)
                             for f in range(len(problem.images))])
     labels = 3 * torch.as_tensor(problem.object_mask[:, HELD_OUT]).long()
-    regions = error_by_region(pred, t(problem.images[:, HELD_OUT]) / 255.0, labels)
+    target = t(problem.images[:, HELD_OUT]) / 255.0
+    regions = error_by_region(pred, target, labels)
     return {"rot": float(np.median(rot)), "trans": float(np.median(trans)), "regions": format_regions(regions),
-            "psnr": heldout_psnr(res.object_field, res.background, t(problem.images) / 255.0, w2c, K, HELD_OUT),
+            "psnr": psnr(pred, target),
             "albedo": albedo_psnr(res.object_field, t(problem.albedo), torch.as_tensor(problem.object_mask),
                                   w2c, K, HELD_OUT),
             "seconds": seconds, "lpips": res.lpips, "pruned": res.pruned,

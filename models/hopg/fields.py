@@ -157,7 +157,6 @@ class BackgroundField(nn.Module):
         radius: Sphere radius, metres (large against the capture volume).
         count: Number of splats (Fibonacci spiral).
         colour: Initial linear colour.
-        colour: Initial linear colour.
         overlap: Splat standard deviation as a fraction of the splat spacing.
         learn_scales: Optimise the splat sizes too (then every render includes the splats).
         neighbours: Nearest splats on the sphere that :meth:`smoothness` ties each splat to.

@@ -74,8 +74,8 @@ class FitConfig:
     """Let the normal-depth term's gradient reach the object poses. Off: the term shapes the
     canonical splats only. Its pose gradient is biased: at GT poses with the appearance settled
     it was 4x the photometric one and pointed the same way in 93 % of frames (with hands), and
-    with it the benchmark box fit stops at 0.80 deg instead of 0.40 deg. Costs a second backward
-    pass through the renderer per frame."""
+    the benchmark box fit ends at 0.67 deg with it against 0.45 deg without (300 steps).
+    Costs a second backward pass through the renderer per frame."""
     prune_every: int = 100
     """Prune transparent object splats every this many steps (0: never)."""
     prune_opacity: float = 0.05
