@@ -12,7 +12,8 @@
    joints 10 deg, hand 5 mm): wall time, time per step next to the paper's ~0.6 s on an A100, and
    the issue's figures against their targets; ``--ablations`` adds the job without the offline
    collision phase (penetration), with the baseline colour model (albedo) and with surface ARAP
-   in place of Tet-ARAP (canonical hand volume kept, % of the GT shape's rest volume).
+   in place of Tet-ARAP (canonical hand volume kept, % of the GT shape's rest volume), and the
+   job started from exact inputs (the profile's ceiling: how far poses drift from ground truth).
 
 Usage: python benchmarks/hopg.py [--parts step,fit,job] [--ablations] [--quick] [--steps 300] [--size 128]
        [--views-per-frame 4] [--points 3000] [--threads 1]
@@ -129,13 +130,15 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
     if ablations:
         cases += [("ablation: no offline collision phase", {"collisions": False}),
                   ("ablation: baseline colour model", {"appearance": "baseline"}),
-                  ("ablation: surface ARAP (not tet)", {"arap": "surface"})]
+                  ("ablation: surface ARAP (not tet)", {"arap": "surface"}),
+                  # The profile's ceiling: started at ground truth, how far the fit drifts and what PSNR it reaches.
+                  ("reference: exact inputs (no noise)", {"from_gt_noise": GtNoise(0.0, 0.0, 0.0, 0.0, 0.0)})]
     if only:  # run the cases whose label contains this text (two processes can then share the cores)
         cases = [c for c in cases if only in c[0]]
     rows = []
     for label, kw in cases:
         t0 = time.perf_counter()
-        m = run_hopg("job", assets, captures, profile=profile, from_gt_noise=GtNoise(), **kw)
+        m = run_hopg("job", assets, captures, profile=profile, **{"from_gt_noise": GtNoise(), **kw})
         wall = time.perf_counter() - t0
         rows.append([label, f"{wall:.0f} s", f"{m['seconds_per_step']:.2f} s ({m['seconds_per_step'] / 0.6:.1f}x the paper's 0.6 s)",
                      f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}",

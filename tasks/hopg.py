@@ -20,7 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +82,8 @@ class HopgProfile:
     tsdf_voxel_m: float = 0.002
     tsdf_frame_stride: int = 3
     backend: str = "auto"
+    learning_rates: dict[str, float] = field(default_factory=dict)
+    """Overrides of the default Adam rates (``optim.default_learning_rates``, ``hands.hand_learning_rates``)."""
 
     def fit_config(self, seed: int, weights: LossWeights | None = None, appearance: str = "decomposed") -> FitConfig:
         return FitConfig(steps=self.steps, views_per_frame=self.views_per_frame, appearance=appearance,
@@ -89,11 +91,15 @@ class HopgProfile:
                          pose_warmup_steps=self.pose_warmup_steps, prune_every=self.prune_every,
                          background_splats=self.background_splats, collision_every=self.collision_every,
                          collision_iterations=self.collision_iterations, collision_self=self.collision_self,
-                         backend=self.backend, seed=seed)
+                         backend=self.backend, seed=seed, learning_rates=dict(self.learning_rates))
 
 
 PROFILES = {
-    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3),
+    # Each frame is in ~25 of the cpu profile's 150 batches, so its pose moves ~lr per visit for
+    # few visits: 3x the default object pose rates take the job's object error from 2.28 deg /
+    # 3.45 mm to 1.51 / 2.62 (RESULTS.md, 2026-12-18 07:37); the hands' rates gained nothing.
+    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3,
+                       learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
                          pose_warmup_steps=1000, prune_every=1000, background_splats=4000, collision_every=15000,
                          collision_iterations=1000, collision_self=True, checkpoint_every=1000, hand_vertex_anchors=True, hand_face_stride=1,
@@ -206,8 +212,9 @@ def build_fit(inputs: HopgInputs, prof: HopgProfile, seed: int, weights: LossWei
               arap: ArapKind = "tet", learning_rates: dict[str, float] | None = None) -> SceneFit:
     """The SceneFit of a job's inputs (hands anchored on the tet proxies of their shapes, with
     the ``arap`` regulariser of :class:`~models.hopg.hands.HandField`); ``learning_rates``
-    overrides the default rates (benchmarks)."""
-    cfg = replace(prof.fit_config(seed, weights, appearance), learning_rates=dict(learning_rates or {}))
+    overrides the profile's rates (benchmarks)."""
+    cfg = prof.fit_config(seed, weights, appearance)
+    cfg = replace(cfg, learning_rates={**cfg.learning_rates, **(learning_rates or {})})
     if not collisions:
         cfg = replace(cfg, collision_every=0, collision_self=False, weights=replace(cfg.weights, collision=0.0))
     hands = None

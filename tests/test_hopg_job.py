@@ -129,3 +129,21 @@ def test_job_without_tracking_outputs_names_the_missing_stage(stores, cache) -> 
         run_hopg("cap", stores[1], stores[0], profile=PROFILE, cache_dir=cache)
     with pytest.raises(HopgInputError, match="nope"):
         run_hopg("nope", stores[1], stores[0], profile=PROFILE, cache_dir=cache)
+
+
+def test_profile_learning_rates_reach_the_optimiser_and_explicit_rates_win(stores, cache) -> None:
+    from tasks.hopg import PROFILES, build_fit
+    from tasks.hopg_inputs import inputs_from_gt_noise
+
+    capture = stores[0].open("cap")
+    train = list(range(capture.n_views))
+    inputs = inputs_from_gt_noise(capture, NOISE, None, train)
+    prof = replace(PROFILE, learning_rates=dict(PROFILES["cpu"].learning_rates))
+    lrs = lambda fit: {g["name"]: g["lr"] for g in fit.opt.param_groups}  # noqa: E731
+    from_profile = lrs(build_fit(inputs, prof, 0, None, "decomposed", False, train, cache_dir=cache))
+    assert from_profile["pose_rotation"] == prof.learning_rates["pose_rotation"]
+    assert from_profile["pose_translation"] == prof.learning_rates["pose_translation"]
+    override = lrs(build_fit(inputs, prof, 0, None, "decomposed", False, train, cache_dir=cache,
+                             learning_rates={"pose_rotation": 1e-4}))
+    assert override["pose_rotation"] == 1e-4
+    assert override["pose_translation"] == prof.learning_rates["pose_translation"]
