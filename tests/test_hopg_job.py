@@ -147,3 +147,28 @@ def test_profile_learning_rates_reach_the_optimiser_and_explicit_rates_win(store
                              learning_rates={"pose_rotation": 1e-4}))
     assert override["pose_rotation"] == 1e-4
     assert override["pose_translation"] == prof.learning_rates["pose_translation"]
+
+
+def test_the_normal_term_does_not_move_the_hands_unless_allowed(stores, cache) -> None:
+    # Only the normal-depth term on: the hand poses and the pose MLP stay put unless the term may
+    # move them (then they do, so the check can fail).
+    from models.hopg.losses import LossWeights
+    from tasks.hopg import build_fit
+    from tasks.hopg_inputs import inputs_from_gt_noise
+
+    capture = stores[0].open("cap")
+    train = list(range(capture.n_views))
+    inputs = inputs_from_gt_noise(capture, NOISE, None, train)
+    weights = LossWeights(l1=0.0, dssim=0.0, smooth=0.0, background_smooth=0.0, arap=0.0, laplacian=0.0, normal=1.0)
+    moved = {}
+    for allowed in (False, True):
+        fit = build_fit(inputs, replace(PROFILE, pose_warmup_steps=0), 0, weights, "decomposed", False, train,
+                        cache_dir=cache)
+        fit.config = replace(fit.config, normal_moves_hands=allowed)
+        side = fit.hands.hands[fit.hands.sides[0]]
+        mlp = [p.detach().clone() for p in side.volumetric.deformation_mlp.parameters()]
+        fit.run(2)
+        moved[allowed] = (float(side.hand_pose.detach().abs().max()), float(side.hand_transl.detach().abs().max()),
+                          max(float((p.detach() - q).abs().max()) for p, q in zip(side.volumetric.deformation_mlp.parameters(), mlp)))
+    assert moved[False] == (0.0, 0.0, 0.0), moved
+    assert min(moved[True]) > 0.0, moved

@@ -10,7 +10,7 @@ random subset of the training views and minimises (supplementary B.2)::
        + 0.1 L_background-smoothness (ours: the sphere's colours, see BackgroundField.smoothness)
 
 with per-parameter Adam rates. The normal-depth term shapes the canonical splats but does not
-move the object poses (``FitConfig.normal_moves_object_poses``). Every ``collision_every``
+move the object poses or the hands (``FitConfig.normal_moves_object_poses``, ``normal_moves_hands``). Every ``collision_every``
 steps (and once at the end) an offline phase moves only the hand poses out of the object
 (``resolve_collisions``), as in the paper.
 
@@ -76,6 +76,11 @@ class FitConfig:
     it was 4x the photometric one and pointed the same way in 93 % of frames (with hands), and
     the benchmark box fit ends at 0.67 deg with it against 0.45 deg without (300 steps).
     Costs a second backward pass through the renderer per frame."""
+    normal_moves_hands: bool = False
+    """Let the normal-depth term's gradient reach the hand meshes (poses and pose MLP). Off: hand
+    splats take their normals from the mesh, so the term had nothing to shape there but the hand
+    geometry, and in the cpu-profile job it cost hand accuracy (MPVPE 6.21 mm with it, 5.71 mm
+    with the whole term off; RESULTS.md 2026-12-18)."""
     prune_every: int = 100
     """Prune transparent object splats every this many steps (0: never)."""
     prune_opacity: float = 0.05
@@ -235,11 +240,12 @@ class SceneFit:
             if w.normal > 0 and self.step_index >= cfg.normal_from_step:
                 out = rendered.output
                 normal = w.normal * normal_depth_consistency(out.normals, out.pgsr_depth, out.alpha, self.K[views])
-                if cfg.normal_moves_object_poses or not self._object_poses_move():
-                    loss = loss + normal
-                else:
-                    self._backward_keeping_pose_grads(normal / len(frames))
+                kept = self._normal_free_tensors(leaves)
+                if kept:
+                    self._backward_keeping_grads(normal / len(frames), kept)
                     total += float(normal.detach()) / len(frames)
+                else:
+                    loss = loss + normal
             (loss / len(frames)).backward()
             total += float(loss.detach()) / len(frames)
         if posed is not None:
@@ -284,14 +290,25 @@ class SceneFit:
     def _object_poses_move(self) -> bool:
         return self.config.optimise_poses and self.step_index >= self.config.pose_warmup_steps
 
-    def _backward_keeping_pose_grads(self, loss: Tensor) -> None:
-        """Back-propagate ``loss`` into everything but the object's poses (a second pass through
-        the renderer: the graph is kept for the photometric loss's backward)."""
-        params = (self.obj.pose_rotation, self.obj.pose_translation)
-        kept = [None if p.grad is None else p.grad.clone() for p in params]
+    def _normal_free_tensors(self, leaves: dict[str, Tensor]) -> list[Tensor]:
+        """The tensors the normal-depth term must not move: the object poses (once they move)
+        and the batch's hand vertices (whose gradient goes on to the hand poses and MLP)."""
+        kept: list[Tensor] = []
+        if not self.config.normal_moves_object_poses and self._object_poses_move():
+            kept += [self.obj.pose_rotation, self.obj.pose_translation]
+        if not self.config.normal_moves_hands:
+            kept += list(leaves.values())
+        return kept
+
+    @staticmethod
+    def _backward_keeping_grads(loss: Tensor, tensors: list[Tensor]) -> None:
+        """Back-propagate ``loss`` into everything but ``tensors``, whose gradients are left as
+        they were (a second pass through the renderer: the graph is kept for the photometric
+        loss's backward)."""
+        kept = [None if t.grad is None else t.grad.clone() for t in tensors]
         loss.backward(retain_graph=True)
-        for p, g in zip(params, kept):
-            p.grad = g
+        for t, g in zip(tensors, kept):
+            t.grad = g
 
     def _online_collision(self, frames: list[int], posed) -> Tensor:
         """Collision loss of the batch's hand vertices against the (detached) posed object, m^2."""
