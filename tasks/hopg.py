@@ -95,11 +95,13 @@ class HopgProfile:
 
 
 PROFILES = {
-    # Each frame is in ~25 of the cpu profile's 150 batches, so its pose moves ~lr per visit for
-    # few visits: 3x the default object pose rates take the job's object error from 2.28 deg /
-    # 3.45 mm to 1.51 / 2.62 (RESULTS.md, 2026-12-18 07:37); the hands' rates gained nothing.
+    # Each frame is in ~25 of the cpu profile's 150 batches, so its poses move ~lr per visit for
+    # few visits: 3x the default pose rates. Object: 2.28 deg / 3.45 mm -> 1.51 / 2.62 (RESULTS.md,
+    # 2026-12-18 07:37); hands, once the normal term no longer reaches them: MPVPE 4.74 mm at step
+    # 100 against 5.29 with 3x translation only (RESULTS.md, 2026-12-18 09:10).
     "cpu": HopgProfile("cpu", steps=150, views_per_frame=3,
-                       learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4}),
+                       learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
+                                       "hand_pose": 6e-3, "hand_transl": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
                          pose_warmup_steps=1000, prune_every=1000, background_splats=4000, collision_every=15000,
                          collision_iterations=1000, collision_self=True, checkpoint_every=1000, hand_vertex_anchors=True, hand_face_stride=1,

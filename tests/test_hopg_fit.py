@@ -103,3 +103,36 @@ def test_the_normal_term_shapes_the_splats_but_does_not_move_the_object_poses(pr
                           float((fit.obj.quats.detach() - quats).abs().max()))
     assert moved[False][0] == 0.0 and moved[False][1] == 0.0 and moved[False][2] > 1e-4, moved
     assert moved[True][0] > 1e-4 and moved[True][1] > 1e-5, moved
+
+
+def test_densification_splits_the_splats_with_the_largest_gradients_and_resumes_exactly(problem, tmp_path) -> None:
+    from models.hopg.fit import SceneFit
+
+    cfg = FitConfig(steps=6, views_per_frame=2, background_splats=300, pose_warmup_steps=0, prune_every=0,
+                    densify_every=2, densify_fraction=0.1, densify_until=0.7, backend="tile")
+
+    def new_fit() -> "SceneFit":
+        return SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+                        problem.normals, problem.colours, TRAIN, cfg)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one thread: the same summation order in both runs
+    try:
+        _densify_and_resume(new_fit, tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _densify_and_resume(new_fit, tmp_path) -> None:
+    fit = new_fit()
+    n0 = fit.obj.num_gaussians
+    fit.run(2)
+    grown = fit.obj.num_gaussians
+    assert grown == n0 + int(0.1 * n0) and fit.densified == grown - n0
+    checkpoint = fit.save(tmp_path / "fit.pt")
+    fit.run(6)  # densifies once more at step 4 (4 <= 0.7 x 6), not at 6
+    assert fit.obj.num_gaussians == grown + int(0.1 * grown)
+    resumed = new_fit()
+    resumed.load(checkpoint)
+    resumed.run(6)
+    torch.testing.assert_close(resumed.obj.means, fit.obj.means, rtol=0, atol=0)

@@ -139,6 +139,29 @@ def test_object_field_pose_refinement_and_pruning() -> None:
     assert obj.appearance.num_gaussians == 90
 
 
+@pytest.mark.parametrize("appearance", ["decomposed", "baseline"])
+def test_split_replaces_each_chosen_surfel_by_two_smaller_children_on_its_plane(appearance) -> None:
+    n = 60
+    normals = fibonacci_sphere(n, dtype=torch.float32)
+    colours = torch.rand(n, 3, generator=torch.Generator().manual_seed(3)) * 0.8 + 0.1
+    obj = ObjectField(0.05 * normals, normals, colours, torch.eye(4, dtype=F64)[None], appearance=appearance)
+    means, scales, quats = obj.means.detach().clone(), obj.scales().detach().clone(), obj.quats.detach().clone()
+    reflect0 = obj.appearance.reflectance().detach().clone()
+    chosen = torch.tensor([3, 17, 42])
+    assert obj.split(chosen, torch.Generator().manual_seed(0)) == 3
+    assert obj.num_gaussians == n + 3 and obj.appearance.num_gaussians == n + 3
+    kept = [i for i in range(n) if i not in chosen.tolist()]
+    torch.testing.assert_close(obj.means[:n - 3].detach(), means[kept])  # the others are untouched
+    children = torch.cat([chosen, chosen])
+    offsets = obj.means[n - 3:].detach() - means[children]
+    assert (offsets.norm(dim=-1) > 0).all()
+    assert ((offsets * normals[children]).sum(-1).abs() < 1e-6).all()  # on the parent's tangent plane
+    assert (offsets.norm(dim=-1) < 4 * scales[children].max(-1).values).all()
+    torch.testing.assert_close(obj.scales()[n - 3:].detach(), scales[children] / 1.6)
+    torch.testing.assert_close(obj.quats[n - 3:].detach(), quats[children])
+    torch.testing.assert_close(obj.appearance.reflectance()[n - 3:].detach(), reflect0[children])
+
+
 def test_background_sphere_faces_inward_and_is_label_zero() -> None:
     bg = BackgroundField(torch.zeros(3), radius=5.0, count=300)
     s = bg.splats(2)

@@ -157,10 +157,10 @@ class DecomposedAppearance(nn.Module):
         """The view-independent colour this model calls intrinsic: the albedo. [N, 3]"""
         return self.albedo()
 
-    def prune(self, keep: Tensor) -> None:
-        """Keep only the Gaussians where ``keep`` [N] bool is true."""
+    def select(self, rows: Tensor) -> None:
+        """Keep the Gaussians ``rows`` picks: a bool mask [N] or indices (repeats copy a Gaussian)."""
         for name in ("albedo_logit", "transfer", "roughness_logit", "specular_logit"):
-            setattr(self, name, nn.Parameter(getattr(self, name).detach()[keep].clone()))
+            setattr(self, name, nn.Parameter(getattr(self, name).detach()[rows].clone()))
 
 
 class SHColourAppearance(nn.Module):
@@ -195,9 +195,9 @@ class SHColourAppearance(nn.Module):
         """View-averaged colour (the DC term), the baseline's stand-in for albedo. [N, 3]"""
         return (self.sh[:, 0] * sh_basis(torch.tensor([0.0, 0.0, 1.0]), 0)[0].item()).clamp_min(0.0)
 
-    def prune(self, keep: Tensor) -> None:
-        """Keep only the Gaussians where ``keep`` [N] bool is true."""
-        self.sh = nn.Parameter(self.sh.detach()[keep].clone())
+    def select(self, rows: Tensor) -> None:
+        """Keep the Gaussians ``rows`` picks: a bool mask [N] or indices (repeats copy a Gaussian)."""
+        self.sh = nn.Parameter(self.sh.detach()[rows].clone())
 
 
 Appearance = DecomposedAppearance | SHColourAppearance

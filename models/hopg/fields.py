@@ -136,10 +136,41 @@ class ObjectField(nn.Module):
         keep = self.opacities() >= min_opacity
         removed = int((~keep).sum())
         if removed:
-            for name in ("means", "quats", "log_scales", "opacity_logit"):
-                setattr(self, name, nn.Parameter(getattr(self, name).detach()[keep].clone()))
-            self.appearance.prune(keep)
+            self._select(keep)
         return removed
+
+    @torch.no_grad()
+    def split(self, chosen: Tensor, generator: torch.Generator | None = None) -> int:
+        """Replace each chosen splat by two (3DGS's split, on the surfel's tangent plane): the
+        children sit at samples of the parent's tangent Gaussian, with 1/1.6 its scales and its
+        orientation, opacity and appearance. Returns how many splats were added.
+
+        Parameters are replaced, so an optimiser must be rebuilt afterwards.
+
+        Args:
+            chosen: Splats to split: a bool mask [N] or indices.
+            generator: For the children's positions (reproducible densification).
+        """
+        idx = torch.arange(self.num_gaussians, device=self.means.device)[chosen]
+        if len(idx) == 0:
+            return 0
+        keep = torch.ones(self.num_gaussians, dtype=torch.bool, device=self.means.device)
+        keep[idx] = False
+        rows = torch.cat([torch.nonzero(keep)[:, 0], idx, idx])
+        tangents = quat_to_matrix(self.quats[idx] / self.quats[idx].norm(dim=-1, keepdim=True))[..., :2]  # [K, 3, 2]
+        sigma = self.scales()[idx]
+        self._select(rows)
+        k = len(idx)
+        noise = torch.randn(2 * k, 2, generator=generator, dtype=self.means.dtype).to(self.means.device)
+        offsets = torch.einsum("kij,kj->ki", tangents.repeat(2, 1, 1), noise * sigma.repeat(2, 1))
+        self.means[-2 * k:] += offsets
+        self.log_scales[-2 * k:] -= math.log(1.6)
+        return k
+
+    def _select(self, rows: Tensor) -> None:
+        for name in ("means", "quats", "log_scales", "opacity_logit"):
+            setattr(self, name, nn.Parameter(getattr(self, name).detach()[rows].clone()))
+        self.appearance.select(rows)
 
 
 class BackgroundField(nn.Module):

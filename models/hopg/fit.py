@@ -85,6 +85,13 @@ class FitConfig:
     """Prune transparent object splats every this many steps (0: never)."""
     prune_opacity: float = 0.05
     """Opacity below which a splat is pruned."""
+    densify_every: int = 0
+    """Split the object splats with the largest mean gradient every this many steps (0: never),
+    until ``densify_until`` of the run: 3DGS's densification, for detail the initial cloud lacks."""
+    densify_fraction: float = 0.05
+    """Share of the object splats split at each densification."""
+    densify_until: float = 0.5
+    """Fraction of the run after which no splat is split (the new ones then settle)."""
     background_splats: int = 2000
     """Splats on the background sphere (0: no background field)."""
     background_radius: float = 10.0
@@ -192,6 +199,8 @@ class SceneFit:
         self.losses: list[float] = []
         self.step_seconds: list[float] = []
         self.pruned = 0
+        self.densified = 0
+        self.mean_grad = torch.zeros(self.obj.num_gaussians, device=self.device)
         self.collisions: list[dict] = []
 
     # ---- setup -----------------------------------------------------------------------------
@@ -274,18 +283,41 @@ class SceneFit:
                 held += [p for n, p in self.hands.named_parameters() if n.endswith(("hand_pose", "hand_transl"))]
             for p in held:
                 p.grad = None  # Adam skips parameters without gradients
+        if self.obj.means.grad is not None:
+            self.mean_grad += self.obj.means.grad.detach().norm(dim=-1).to(self.mean_grad.dtype)
         self.opt.step()
         self.step_index += 1
         if cfg.prune_every and self.step_index % cfg.prune_every == 0 and self.step_index < cfg.steps:
             removed = self.obj.prune(cfg.prune_opacity)
             if removed:
                 self.pruned += removed
-                self.opt = self._make_optimizer()
+                self._fields_changed()
+        if (cfg.densify_every and self.step_index % cfg.densify_every == 0
+                and self.step_index <= cfg.densify_until * cfg.steps):
+            self.densify()
         if (cfg.collision_every and self.step_index % cfg.collision_every == 0 and self.step_index < cfg.steps):
             self.resolve_collisions()
         self.losses.append(total)
         self.step_seconds.append(time.perf_counter() - t0)
         return total
+
+    def densify(self) -> int:
+        """Split the ``densify_fraction`` of object splats with the largest summed mean-gradient
+        norm since the last change of the fields; returns how many were added."""
+        k = int(self.config.densify_fraction * self.obj.num_gaussians)
+        if k == 0 or not bool((self.mean_grad > 0).any()):
+            return 0
+        gen = torch.Generator().manual_seed(self.config.seed * 100003 + self.step_index)
+        added = self.obj.split(self.mean_grad.topk(k).indices, generator=gen)
+        self.densified += added
+        self._fields_changed()
+        return added
+
+    def _fields_changed(self) -> None:
+        """After pruning or densifying: a new optimiser (the parameters were replaced) and fresh
+        gradient sums."""
+        self.opt = self._make_optimizer()
+        self.mean_grad = torch.zeros(self.obj.num_gaussians, device=self.device)
 
     def _object_poses_move(self) -> bool:
         return self.config.optimise_poses and self.step_index >= self.config.pose_warmup_steps
@@ -371,6 +403,7 @@ class SceneFit:
                 "batches_position": self.batches.position, "view_rng": self.view_gen.get_state(),
                 "step": self.step_index, "losses": torch.tensor(self.losses, dtype=torch.float64),
                 "step_seconds": torch.tensor(self.step_seconds, dtype=torch.float64), "pruned": self.pruned,
+                "densified": self.densified, "mean_grad": self.mean_grad.clone(),
                 "collisions": [{k: float(v) for k, v in c.items()} for c in self.collisions]}
 
     def load_fields(self, fields: dict[str, dict[str, Tensor]]) -> None:
@@ -396,6 +429,8 @@ class SceneFit:
         self.losses = state["losses"].tolist()
         self.step_seconds = state["step_seconds"].tolist()
         self.pruned = int(state["pruned"])
+        self.densified = int(state.get("densified", 0))
+        self.mean_grad = state.get("mean_grad", torch.zeros(self.obj.num_gaussians)).to(self.device)
         self.collisions = [dict(c) for c in state["collisions"]]
 
     def save(self, path: str | Path) -> Path:
