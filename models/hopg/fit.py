@@ -79,8 +79,8 @@ class FitConfig:
     normal_moves_hands: bool = False
     """Let the normal-depth term's gradient reach the hand meshes (poses and pose MLP). Off: hand
     splats take their normals from the mesh, so the term had nothing to shape there but the hand
-    geometry, and in the cpu-profile job it cost hand accuracy (MPVPE 6.21 mm with it, 5.71 mm
-    with the whole term off; RESULTS.md 2026-12-18)."""
+    geometry, and in the cpu-profile job it cost hand accuracy: MPVPE 6.75 mm with it, 6.47 mm
+    without (RESULTS.md, 2026-12-18 09:23 / 09:25), and with it larger hand rates only drifted."""
     prune_every: int = 100
     """Prune transparent object splats every this many steps (0: never)."""
     prune_opacity: float = 0.05
