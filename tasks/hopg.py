@@ -98,7 +98,8 @@ PROFILES = {
     # Each frame is in ~25 of the cpu profile's 150 batches, so its poses move ~lr per visit for
     # few visits: 3x the default pose rates. Object: 2.28 deg / 3.45 mm -> 1.51 / 2.62 (RESULTS.md,
     # 2026-12-18 07:37); hands, once the normal term no longer reaches them: MPVPE 4.74 mm at step
-    # 100 against 5.29 with 3x translation only (RESULTS.md, 2026-12-18 09:10).
+    # 100 against 5.29 with 3x translation only (RESULTS.md, 2026-12-18 09:10); the benchmark
+    # job's MPVPE 6.47 -> 5.42 mm (2026-12-18 09:25 / 09:59 rows).
     "cpu": HopgProfile("cpu", steps=150, views_per_frame=3,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
                                        "hand_pose": 6e-3, "hand_transl": 9e-4}),
