@@ -168,7 +168,9 @@ def test_the_normal_term_does_not_move_the_hands_unless_allowed(stores, cache) -
         side = fit.hands.hands[fit.hands.sides[0]]
         mlp = [p.detach().clone() for p in side.volumetric.deformation_mlp.parameters()]
         fit.run(2)
+        mlp_moved = max(float((p.detach() - q).abs().max())
+                        for p, q in zip(side.volumetric.deformation_mlp.parameters(), mlp))
         moved[allowed] = (float(side.hand_pose.detach().abs().max()), float(side.hand_transl.detach().abs().max()),
-                          max(float((p.detach() - q).abs().max()) for p, q in zip(side.volumetric.deformation_mlp.parameters(), mlp)))
+                          mlp_moved)
     assert moved[False] == (0.0, 0.0, 0.0), moved
     assert min(moved[True]) > 0.0, moved

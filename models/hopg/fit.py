@@ -10,9 +10,9 @@ random subset of the training views and minimises (supplementary B.2)::
        + 0.1 L_background-smoothness (ours: the sphere's colours, see BackgroundField.smoothness)
 
 with per-parameter Adam rates. The normal-depth term shapes the canonical splats but does not
-move the object poses or the hands (``FitConfig.normal_moves_object_poses``, ``normal_moves_hands``). Every ``collision_every``
-steps (and once at the end) an offline phase moves only the hand poses out of the object
-(``resolve_collisions``), as in the paper.
+move the object poses or the hands (``FitConfig.normal_moves_object_poses``,
+``normal_moves_hands``). Every ``collision_every`` steps (and once at the end) an offline
+phase moves only the hand poses out of the object (``resolve_collisions``), as in the paper.
 
 :class:`SceneFit` holds the whole optimisation state, so a job can checkpoint it
 (:meth:`SceneFit.save`, tensors only, loaded with ``weights_only=True``) and resume bit for bit.
@@ -283,7 +283,7 @@ class SceneFit:
                 held += [p for n, p in self.hands.named_parameters() if n.endswith(("hand_pose", "hand_transl"))]
             for p in held:
                 p.grad = None  # Adam skips parameters without gradients
-        if self.obj.means.grad is not None:
+        if cfg.densify_every and self.obj.means.grad is not None:
             self.mean_grad += self.obj.means.grad.detach().norm(dim=-1).to(self.mean_grad.dtype)
         self.opt.step()
         self.step_index += 1
