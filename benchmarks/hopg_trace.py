@@ -3,13 +3,14 @@
 Traces, every ``--every`` steps, the median object pose error against ground truth, the same
 after removing the one rigid offset all frames share (``common_pose_offset``: the part a learned
 texture can absorb), that offset, and the hand MPVPE. Cases side by side on one capture (21
-views x 30 frames, two hands, seed 5): the job's inputs (GT + noise), exact GT hands, and the
-capture without hands. The 2026-12-14 diagnosis of issue 7 (object poses drift in the object
-frame when hands are in the images, exact or not) is reproduced with
-``--cases noisy,gt-hands,no-hands``.
+views x 30 frames, two hands, seed 5): the job's inputs (GT + noise), exact GT hands, the
+capture without hands, and everything exact (how far the poses wander when there is nothing
+to correct). The 2026-12-14 diagnosis of issue 7 (object poses drift in the object frame when
+hands are in the images, exact or not) is reproduced with ``--cases noisy,gt-hands,no-hands``;
+``--cases exact`` with and without ``--rates`` shows the drift growing with the pose rates.
 
 Usage: python benchmarks/hopg_trace.py [--size 96] [--steps 150] [--every 15]
-       [--cases noisy,gt-hands,no-hands] [--rates pose_rotation=0.036,pose_translation=0.00345] [--quick]
+       [--cases noisy,gt-hands,no-hands,exact] [--rates pose_rotation=0.036,pose_translation=0.00345] [--quick]
 Without ``--quick`` the table is appended to benchmarks/RESULTS.md.
 """
 
@@ -36,7 +37,18 @@ CASES = {
     "noisy": (2, GtNoise()),
     "gt-hands": (2, GtNoise(joint_rotation_deg=0.0, hand_rotation_deg=0.0, hand_translation_mm=0.0)),
     "no-hands": (0, GtNoise()),
+    # Started at ground truth: how far the poses move when there is nothing to correct.
+    "exact": (2, GtNoise(0.0, 0.0, 0.0, 0.0, 0.0)),
 }
+
+
+def describe_start(hands: int, noise: GtNoise) -> str:
+    """The initial errors of a case, in words."""
+    obj = f"object {noise.object_rotation_deg:g} deg / {noise.object_translation_mm:g} mm"
+    if hands == 0:
+        return obj + ", no hands"
+    return (f"{obj}, hands {noise.joint_rotation_deg:g} deg per joint + {noise.hand_rotation_deg:g} deg / "
+            f"{noise.hand_translation_mm:g} mm")
 
 
 def trace(root: Path, case: str, size: int, frames: int, steps: int, every: int, rates: dict[str, float]) -> list[list[str]]:
@@ -97,9 +109,9 @@ def main() -> None:
     table = markdown_table(header, rows)
     print(table)
     if not args.quick:
-        note = (f"Capture: 21 views x {args.frames} frames at {args.size} px, seed 5; initial errors 3 deg / 5 mm "
-                f"(object), 10 deg per joint + 3 deg / 5 mm (noisy hands); cpu profile with {args.steps} steps; "
-                f"rate overrides: {rates or 'none'}.")
+        starts = "; ".join(f"{case}: {describe_start(*CASES[case])}" for case in cases)
+        note = (f"Capture: 21 views x {args.frames} frames at {args.size} px, seed 5. Initial errors, {starts}. "
+                f"cpu profile with {args.steps} steps; rate overrides: {rates or 'none'}.")
         append_results("HOPG job pose trace (benchmarks/hopg_trace.py)", table + "\n\n" + note)
 
 

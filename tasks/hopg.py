@@ -67,6 +67,8 @@ class HopgProfile:
     """Evenly spaced views never fitted, for the held-out figures."""
     lr_final_factor: float = 0.01
     pose_warmup_steps: int = 20
+    pose_ramp_steps: int = 0
+    """Steps over which the pose rates rise from 0 after the warm-up (``FitConfig.pose_ramp_steps``)."""
     prune_every: int = 100
     background_splats: int = 1000
     collision_every: int = 0
@@ -88,7 +90,8 @@ class HopgProfile:
     def fit_config(self, seed: int, weights: LossWeights | None = None, appearance: str = "decomposed") -> FitConfig:
         return FitConfig(steps=self.steps, views_per_frame=self.views_per_frame, appearance=appearance,
                          weights=weights or LossWeights(), lr_final_factor=self.lr_final_factor,
-                         pose_warmup_steps=self.pose_warmup_steps, prune_every=self.prune_every,
+                         pose_warmup_steps=self.pose_warmup_steps, pose_ramp_steps=self.pose_ramp_steps,
+                         prune_every=self.prune_every,
                          background_splats=self.background_splats, collision_every=self.collision_every,
                          collision_iterations=self.collision_iterations, collision_self=self.collision_self,
                          backend=self.backend, seed=seed, learning_rates=dict(self.learning_rates))

@@ -105,6 +105,30 @@ def test_the_normal_term_shapes_the_splats_but_does_not_move_the_object_poses(pr
     assert moved[True][0] > 1e-4 and moved[True][1] > 1e-5, moved
 
 
+def test_pose_ramp_shrinks_the_first_pose_steps_by_its_fraction(problem) -> None:
+    # Adam's first step on a parameter is lr per coordinate whatever the gradient's size, so the
+    # first pose step after the warm-up is exactly the rate; with a 4-step ramp it is a quarter.
+    from dataclasses import replace
+
+    from models.hopg.fit import SceneFit
+
+    cfg = FitConfig(steps=4, views_per_frame=2, background_splats=0, pose_warmup_steps=1, prune_every=0,
+                    backend="tile")
+    first = {}
+    for ramp in (0, 4):
+        fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+                       problem.normals, problem.colours, TRAIN, replace(cfg, pose_ramp_steps=ramp))
+        fit.run(1)
+        assert float(fit.obj.pose_translation.detach().abs().max()) == 0.0  # held in the warm-up
+        fit.run(2)
+        first[ramp] = (float(fit.obj.pose_rotation.detach().abs().max()),
+                       float(fit.obj.pose_translation.detach().abs().max()))
+    lr_step = 0.1 ** (1 / 3)  # the exponential decay at step 1 of 4 (final factor 0.1)
+    assert first[0][0] == pytest.approx(2e-3 * lr_step, rel=1e-3) and first[0][1] == pytest.approx(3e-4 * lr_step, rel=1e-3)
+    assert first[4][0] == pytest.approx(first[0][0] / 4, rel=1e-3), first
+    assert first[4][1] == pytest.approx(first[0][1] / 4, rel=1e-3), first
+
+
 def test_densification_splits_the_splats_with_the_largest_gradients_and_resumes_exactly(problem, tmp_path) -> None:
     from models.hopg.fit import SceneFit
 

@@ -44,6 +44,10 @@ STATE_VERSION = 2
 """Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position)."""
 
 
+#: The parameter kinds :attr:`FitConfig.pose_ramp_steps` ramps: object and hand pose deltas.
+POSE_RATES = ("pose_rotation", "pose_translation", "hand_pose", "hand_transl")
+
+
 @dataclass
 class FitConfig:
     """Settings of :class:`SceneFit` / :func:`fit_scene`."""
@@ -68,6 +72,10 @@ class FitConfig:
     """Refine the per-frame object poses (se(3) deltas)."""
     pose_warmup_steps: int = 0
     """Steps at the start with object and hand poses held (appearance settles before poses move)."""
+    pose_ramp_steps: int = 0
+    """Steps over which the pose rates (object and hands) rise linearly from 0 once poses move.
+    Adam's first steps are about lr whatever the gradient's size, so without a ramp poses that
+    start at ground truth jump by about one rate per coordinate on their first visits."""
     normal_from_step: int = 0
     """First step with the normal-depth consistency term."""
     normal_moves_object_poses: bool = False
@@ -226,8 +234,10 @@ class SceneFit:
         cfg, w = self.config, self.config.weights
         t0 = time.perf_counter()
         decay = cfg.lr_final_factor ** (self.step_index / max(cfg.steps - 1, 1))
+        ramp = min(1.0, max(0.0, (self.step_index - cfg.pose_warmup_steps + 1) / cfg.pose_ramp_steps)) \
+            if cfg.pose_ramp_steps > 0 else 1.0
         for g in self.opt.param_groups:
-            g["lr"] = self.base_lrs[g["name"]] * decay
+            g["lr"] = self.base_lrs[g["name"]] * decay * (ramp if g["name"] in POSE_RATES else 1.0)
         self.opt.zero_grad(set_to_none=True)
         frames = self.batches.sample()
         total = 0.0
