@@ -4,13 +4,13 @@ Traces, every ``--every`` steps, the median object pose error against ground tru
 after removing the one rigid offset all frames share (``common_pose_offset``: the part a learned
 texture can absorb), that offset, and the hand MPVPE. Cases side by side on one capture (21
 views x 30 frames, two hands, seed 5): the job's inputs (GT + noise), exact GT hands, the
-capture without hands, and everything exact (how far the poses wander when there is nothing
+capture without hands, and everything exact, with or without hands (how far the poses wander when there is nothing
 to correct). The 2026-12-14 diagnosis of issue 7 (object poses drift in the object frame when
 hands are in the images, exact or not) is reproduced with ``--cases noisy,gt-hands,no-hands``;
 ``--cases exact`` with and without ``--rates`` shows the drift growing with the pose rates.
 
 Usage: python benchmarks/hopg_trace.py [--size 96] [--steps 150] [--every 15]
-       [--cases noisy,gt-hands,no-hands,exact] [--rates pose_rotation=0.036,pose_translation=0.00345] [--quick]
+       [--cases noisy,gt-hands,no-hands,exact,exact-no-hands] [--rates pose_rotation=0.036,pose_translation=0.00345] [--quick]
 Without ``--quick`` the table is appended to benchmarks/RESULTS.md.
 """
 
@@ -39,6 +39,7 @@ CASES = {
     "no-hands": (0, GtNoise()),
     # Started at ground truth: how far the poses move when there is nothing to correct.
     "exact": (2, GtNoise(0.0, 0.0, 0.0, 0.0, 0.0)),
+    "exact-no-hands": (0, GtNoise(0.0, 0.0, 0.0, 0.0, 0.0)),
 }
 
 

@@ -44,7 +44,7 @@ STATE_VERSION = 2
 """Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position)."""
 
 
-#: The parameter kinds :attr:`FitConfig.pose_ramp_steps` ramps: object and hand pose deltas.
+#: The pose parameter kinds (object and hand pose deltas): held in the warm-up, ramped after it.
 POSE_RATES = ("pose_rotation", "pose_translation", "hand_pose", "hand_transl")
 
 
@@ -234,8 +234,7 @@ class SceneFit:
         cfg, w = self.config, self.config.weights
         t0 = time.perf_counter()
         decay = cfg.lr_final_factor ** (self.step_index / max(cfg.steps - 1, 1))
-        ramp = min(1.0, max(0.0, (self.step_index - cfg.pose_warmup_steps + 1) / cfg.pose_ramp_steps)) \
-            if cfg.pose_ramp_steps > 0 else 1.0
+        ramp = self._pose_ramp()
         for g in self.opt.param_groups:
             g["lr"] = self.base_lrs[g["name"]] * decay * (ramp if g["name"] in POSE_RATES else 1.0)
         self.opt.zero_grad(set_to_none=True)
@@ -288,11 +287,10 @@ class SceneFit:
             bg_smooth.backward()
             total += float(bg_smooth.detach())
         if self.step_index < cfg.pose_warmup_steps:
-            held = [self.obj.pose_rotation, self.obj.pose_translation]
-            if self.hands is not None:
-                held += [p for n, p in self.hands.named_parameters() if n.endswith(("hand_pose", "hand_transl"))]
-            for p in held:
-                p.grad = None  # Adam skips parameters without gradients
+            for g in self.opt.param_groups:
+                if g["name"] in POSE_RATES:
+                    for p in g["params"]:
+                        p.grad = None  # Adam skips parameters without gradients
         if cfg.densify_every and self.obj.means.grad is not None:
             self.mean_grad += self.obj.means.grad.detach().norm(dim=-1).to(self.mean_grad.dtype)
         self.opt.step()
@@ -328,6 +326,13 @@ class SceneFit:
         gradient sums."""
         self.opt = self._make_optimizer()
         self.mean_grad = torch.zeros(self.obj.num_gaussians, device=self.device)
+
+    def _pose_ramp(self) -> float:
+        """Factor on the pose rates this step: 0 -> 1 over ``pose_ramp_steps`` after the warm-up."""
+        cfg = self.config
+        if cfg.pose_ramp_steps <= 0:
+            return 1.0
+        return min(1.0, max(0.0, (self.step_index - cfg.pose_warmup_steps + 1) / cfg.pose_ramp_steps))
 
     def _object_poses_move(self) -> bool:
         return self.config.optimise_poses and self.step_index >= self.config.pose_warmup_steps
