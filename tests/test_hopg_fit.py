@@ -129,6 +129,24 @@ def test_pose_ramp_shrinks_the_first_pose_steps_by_its_fraction(problem) -> None
     assert first[4][1] == pytest.approx(first[0][1] / 4, rel=1e-3), first
 
 
+def test_coarse_to_fine_levels_join_the_loss_only_for_their_steps(problem) -> None:
+    from dataclasses import replace
+
+    from models.hopg.fit import SceneFit
+
+    cfg = FitConfig(steps=4, views_per_frame=2, background_splats=0, prune_every=0, backend="tile",
+                    coarse_pools=(4, 8))
+    first_loss = {}
+    for c2f in (0, 2):
+        fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+                       problem.normals, problem.colours, TRAIN, replace(cfg, coarse_to_fine_steps=c2f))
+        assert fit._coarse_pools() == ((4, 8) if c2f else ())
+        first_loss[c2f] = fit.step()  # same seed, same state, same batch and views: only the term differs
+        fit.run(2)
+        assert fit.step_index == 2 and fit._coarse_pools() == ()
+    assert first_loss[2] > first_loss[0]
+
+
 def test_densification_splits_the_splats_with_the_largest_gradients_and_resumes_exactly(problem, tmp_path) -> None:
     from models.hopg.fit import SceneFit
 

@@ -12,8 +12,8 @@ import torch
 from models.hopg.appearance import DecomposedAppearance, SHColourAppearance, ShadingInputs, reflect
 from models.hopg.evaluate import common_pose_offset, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
-from models.hopg.losses import (dssim_loss, depth_normals, lpips_status, normal_depth_consistency,
-                                pose_smoothness, ssim)
+from models.hopg.losses import (dssim_loss, depth_normals, l1_loss, lpips_status, normal_depth_consistency,
+                                pose_smoothness, pyramid_l1, ssim)
 from models.hopg.optim import TemporalBatches, build_optimizer, default_learning_rates
 from models.hopg.rigid import matrix_to_quat, quat_multiply, quat_to_matrix, rotation_angle, se3_exp, so3_exp
 from models.hopg.sh import fibonacci_sphere
@@ -72,6 +72,28 @@ def test_ssim_is_one_for_identical_images_and_dssim_grows_with_noise() -> None:
     small = dssim_loss(img + 0.02 * torch.randn(img.shape, generator=g), img)
     large = dssim_loss(img + 0.2 * torch.randn(img.shape, generator=g), img)
     assert 0 < small < large
+
+
+def _checkered_disc(disc_shift: int, texture_shift: int, size: int = 64) -> torch.Tensor:
+    """[1, H, W, 3]: a disc with a 2-px checker on a dark background, disc and checker shifted along x."""
+    y, x = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    inside = ((x - size / 2 - disc_shift) ** 2 + (y - size / 2) ** 2) < (size / 4) ** 2
+    checker = (((x - texture_shift) // 2 + y // 2) % 2).float()
+    img = torch.where(inside, 0.2 + 0.6 * checker, torch.full_like(checker, 0.1))
+    return img[None, ..., None].expand(1, size, size, 3)
+
+
+def test_pyramid_l1_weighs_the_outline_more_than_the_texture() -> None:
+    still = _checkered_disc(0, 0)
+    texture_slid = _checkered_disc(0, 3)  # the checker moves inside the disc, the outline stays
+    moved = _checkered_disc(3, 3)  # disc and checker move together
+    pools = (4, 8, 16)
+    assert pyramid_l1(still, still, pools).item() == 0.0
+    # At full resolution the slid texture costs almost what the moving object costs (the
+    # texture's edges dominate) ...
+    assert l1_loss(texture_slid, still) > 0.8 * l1_loss(moved, still)
+    # ... on the coarse levels the checker averages out and mostly the outline counts (0.13).
+    assert pyramid_l1(texture_slid, still, pools) < 0.25 * pyramid_l1(moved, still, pools)
 
 
 def test_depth_normals_of_a_plane_and_consistency_loss_zero_for_matching_normals() -> None:

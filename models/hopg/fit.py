@@ -34,7 +34,8 @@ from models.hand.collision import CollisionReport, ReferenceSurface, collision_l
 
 from .fields import BackgroundField, ObjectField
 from .hands import HandField, hand_learning_rates
-from .losses import LossWeights, dssim_loss, l1_loss, lpips_status, normal_depth_consistency, pose_smoothness
+from .losses import (LossWeights, dssim_loss, l1_loss, lpips_status, normal_depth_consistency, pose_smoothness,
+                     pyramid_l1)
 from .optim import TemporalBatches, build_optimizer, sample_views
 from .render import Backend
 from .scene import camera_centres, render_frame
@@ -76,6 +77,11 @@ class FitConfig:
     """Steps over which the pose rates (object and hands) rise linearly from 0 once poses move.
     Adam's first steps are about lr whatever the gradient's size, so without a ramp poses that
     start at ground truth jump by about one rate per coordinate on their first visits."""
+    coarse_to_fine_steps: int = 0
+    """Steps from the start with the coarse-to-fine L1 (``coarse_pools``, weight
+    ``weights.coarse`` per level) added to the photometric loss; 0: never."""
+    coarse_pools: tuple[int, ...] = (4, 8, 16)
+    """Block sizes (pixels) of the coarse-to-fine levels."""
     normal_from_step: int = 0
     """First step with the normal-depth consistency term."""
     normal_moves_object_poses: bool = False
@@ -254,7 +260,7 @@ class SceneFit:
             rendered = render_frame(self.obj, self.background, f, self.w2c[views], self.K[views], self.width,
                                     self.height, cfg.backend, hands=self.hands, hand_sides=self.sides_in(f),
                                     posed=frame_posed)
-            loss = photometric_loss(rendered.image, self.target[f, views], w, self.lpips_loss)
+            loss = photometric_loss(rendered.image, self.target[f, views], w, self.lpips_loss, self._coarse_pools())
             if w.normal > 0 and self.step_index >= cfg.normal_from_step:
                 out = rendered.output
                 normal = w.normal * normal_depth_consistency(out.normals, out.pgsr_depth, out.alpha, self.K[views])
@@ -326,6 +332,10 @@ class SceneFit:
         gradient sums."""
         self.opt = self._make_optimizer()
         self.mean_grad = torch.zeros(self.obj.num_gaussians, device=self.device)
+
+    def _coarse_pools(self) -> tuple[int, ...]:
+        """The coarse-to-fine levels of this step (none once ``coarse_to_fine_steps`` are done)."""
+        return tuple(self.config.coarse_pools) if self.step_index < self.config.coarse_to_fine_steps else ()
 
     def _pose_ramp(self) -> float:
         """Factor on the pose rates this step: 0 -> 1 over ``pose_ramp_steps`` after the warm-up."""
@@ -497,9 +507,13 @@ def fit_scene(images: np.ndarray | Tensor, K, world_to_cam, initial_poses, point
     return fit.result()
 
 
-def photometric_loss(pred: Tensor, target: Tensor, weights: LossWeights, lpips_loss=None) -> Tensor:
-    """``w_l1 L1 + w_dssim D-SSIM (+ w_lpips LPIPS when available)`` of [V, H, W, 3] images."""
+def photometric_loss(pred: Tensor, target: Tensor, weights: LossWeights, lpips_loss=None,
+                     coarse_pools: tuple[int, ...] = ()) -> Tensor:
+    """``w_l1 L1 + w_dssim D-SSIM (+ w_lpips LPIPS when available) (+ w_coarse pyramid L1 over
+    coarse_pools)`` of [V, H, W, 3] images."""
     loss = weights.l1 * l1_loss(pred, target) + weights.dssim * dssim_loss(pred, target)
+    if coarse_pools and weights.coarse > 0:
+        loss = loss + weights.coarse * pyramid_l1(pred, target, coarse_pools)
     if lpips_loss is not None and weights.lpips > 0:
         loss = loss + weights.lpips * lpips_loss(pred, target)
     return loss

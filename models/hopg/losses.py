@@ -35,11 +35,30 @@ class LossWeights:
     collision: float = 0.0
     """Online hand-object collision term (m^2 summed over penetrating vertices); the paper resolves
     collisions only in the offline phases, so it is off by default."""
+    coarse: float = 1.0
+    """Weight of each level of the coarse-to-fine L1 (:func:`pyramid_l1`); used only while
+    ``FitConfig.coarse_to_fine_steps`` runs, with ``FitConfig.coarse_pools`` as its levels."""
 
 
 def l1_loss(pred: Tensor, target: Tensor) -> Tensor:
     """Mean absolute error over [V, H, W, C]."""
     return (pred - target).abs().mean()
+
+
+def pyramid_l1(pred: Tensor, target: Tensor, pools: tuple[int, ...]) -> Tensor:
+    """Sum over ``pools`` of the L1 between k x k box-averaged copies of [V, H, W, C] images.
+
+    Why: a texture learnt at slightly wrong poses pins them, since moving a pose alone
+    misaligns every texture edge at once, while the silhouettes that could pull the poses back
+    are a thin band. Averaging both images over k x k blocks blurs the texture edges away but
+    keeps the object's outline against the background, so the coarse levels weigh the outline
+    more (the image-pyramid schedule of photometric pose refinement, as in BARF's coarse-to-fine).
+    """
+    x, y = pred.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2)
+    loss = pred.new_zeros(())
+    for k in pools:
+        loss = loss + (F.avg_pool2d(x, k, ceil_mode=True) - F.avg_pool2d(y, k, ceil_mode=True)).abs().mean()
+    return loss
 
 
 def _gaussian_window(size: int, sigma: float, channels: int, like: Tensor) -> Tensor:
