@@ -4,7 +4,8 @@
    views at 128x128 (forward + backward + Adam), decomposed appearance.
 2. A fit at the benchmark's default size (``--size``, ``--steps``, ``--views-per-frame``):
    starting from the GT canonical surface sampled to points (mid-grey colours) and GT poses
-   perturbed by 3 deg / 5 mm, for the decomposed model and the 3DGS SH-colour baseline:
+   perturbed by 3 deg / 5 mm, for the decomposed model and the 3DGS SH-colour baseline (both with the
+   coarse-to-fine L1 levels for the first two thirds of the steps):
    median pose errors, held-out PSNR (4 of 21 views) and albedo PSNR on object pixels.
 
 3. ``--parts job``: the ``cpu`` profile job (``tasks.hopg.run_hopg``) on a synthetic capture with
@@ -75,8 +76,11 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
     # Appearance settles for a fifth of the run before poses move; every rate decays to 1 %: Adam's
     # steps are ~lr whatever the gradient, so only a small final rate lets poses settle (at 0.1 the
     # pose noise floor from random view subsets was ~1 deg / 1.3 mm even when started at GT).
+    # The coarse-to-fine levels for the first two thirds: without them the texture learnt in the
+    # warm-up pins the offset all frames share (0.45 deg / 1.33 mm; RESULTS.md 2026-12-18 15:50).
     cfg = FitConfig(steps=steps, views_per_frame=views_per_frame, appearance=appearance, lr_final_factor=0.01,
-                    background_splats=1000, pose_warmup_steps=steps // 5, backend="tile")
+                    background_splats=1000, pose_warmup_steps=steps // 5, coarse_to_fine_steps=2 * steps // 3,
+                    backend="tile")
     t0 = time.perf_counter()
     fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
                    problem.normals, problem.colours, train, cfg)

@@ -35,9 +35,13 @@ class LossWeights:
     collision: float = 0.0
     """Online hand-object collision term (m^2 summed over penetrating vertices); the paper resolves
     collisions only in the offline phases, so it is off by default."""
-    coarse: float = 1.0
+    coarse: float = 2.0
     """Weight of each level of the coarse-to-fine L1 (:func:`pyramid_l1`); used only while
-    ``FitConfig.coarse_to_fine_steps`` runs, with ``FitConfig.coarse_pools`` as its levels."""
+    ``FitConfig.coarse_to_fine_steps`` runs, with ``FitConfig.coarse_pools`` as its levels.
+    On the benchmark box fit (levels 4, 8, 16 for 200 of 300 steps) weight 1 gave 0.38 deg /
+    1.03 mm, 2 gave 0.50 / 0.93 and 4 gave 0.72 / 0.94: more weight pulls the shared offset
+    in but leaves less of the run for the rotations, which need the fine texture (RESULTS.md,
+    2026-12-18 16:15)."""
 
 
 def l1_loss(pred: Tensor, target: Tensor) -> Tensor:
