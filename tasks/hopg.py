@@ -105,7 +105,10 @@ PROFILES = {
     # 2026-12-18 07:37); hands, once the normal term no longer reaches them: MPVPE 4.74 mm at step
     # 100 against 5.29 with 3x translation only (RESULTS.md, 2026-12-18 09:10); the benchmark
     # job's MPVPE 6.47 -> 5.42 mm (2026-12-18 09:25 / 09:59 rows).
-    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3,
+    # The coarse-to-fine levels for the first 100 steps: 28.12 dB, object 1.62 deg / 2.26 mm, MPVPE
+    # 5.34 mm, penetration 0.33 mm against 27.99, 1.62 / 2.61, 5.42, 0.65 without (RESULTS.md,
+    # 2026-12-18 16:45).
+    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3, coarse_to_fine_steps=100,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
                                        "hand_pose": 6e-3, "hand_transl": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
