@@ -39,7 +39,7 @@ class LossWeights:
     """Weight of each level of the coarse-to-fine L1 (:func:`pyramid_l1`); used only while
     ``FitConfig.coarse_to_fine_steps`` runs, with ``FitConfig.coarse_pools`` as its levels.
     On the benchmark box fit (levels 4, 8, 16 for 200 of 300 steps) weight 1 gave 0.38 deg /
-    1.03 mm, 2 gave 0.50 / 0.93 and 4 gave 0.72 / 0.94: more weight pulls the shared offset
+    1.03 mm, 2 gave 0.503 / 0.93 and 4 gave 0.72 / 0.94: more weight pulls the shared offset
     in but leaves less of the run for the rotations, which need the fine texture (RESULTS.md,
     2026-12-18 16:15)."""
 
