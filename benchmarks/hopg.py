@@ -78,6 +78,8 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
     # pose noise floor from random view subsets was ~1 deg / 1.3 mm even when started at GT).
     # The coarse-to-fine levels for the first two thirds: without them the texture learnt in the
     # warm-up pins the offset all frames share (0.45 deg / 1.33 mm; RESULTS.md 2026-12-18 15:50).
+    # Fading them out over the whole fit with twice the rotation rate helps this capture (seed 17)
+    # and seed 18 but not seed 19 (RESULTS.md 2026-12-18 19:25), so the schedule stays.
     cfg = FitConfig(steps=steps, views_per_frame=views_per_frame, appearance=appearance, lr_final_factor=0.01,
                     background_splats=1000, pose_warmup_steps=steps // 5, coarse_to_fine_steps=2 * steps // 3,
                     backend="tile")
@@ -171,6 +173,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--views-per-frame", type=int, default=4)
     ap.add_argument("--points", type=int, default=3000)
+    ap.add_argument("--seed", type=int, default=17, help="seed of the fit's synthetic capture (17: strong specular)")
+    ap.add_argument("--appearances", default="decomposed,baseline", help="appearance models of the fit part")
     ap.add_argument("--step-reps", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
     args = ap.parse_args()
@@ -180,7 +184,7 @@ def main() -> None:
     parts = set(args.parts.split(","))
     train = [v for v in range(21) if v not in HELD_OUT]
     rows = []
-    lpips_note = ""
+    lpips_note, fit_capture = "", ""
     with tempfile.TemporaryDirectory() as tmp:
         if "step" in parts:
             step_size = 32 if args.quick else 128
@@ -192,11 +196,13 @@ def main() -> None:
             rows.append([f"{label}, static backdrop (built once: {build_s:.1f} s)",
                          f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", "", ""])
         if "fit" in parts:
-            problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points)
+            problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points, seed=args.seed)
+            fit_capture = (f"Synthetic box, checker texture, seed {args.seed} (roughness {problem.roughness:.2f}, "
+                           f"specular {problem.specular:.2f}), ")
             r0, t0 = pose_errors(problem.init_poses, problem.gt_poses)
             rows.append(["initial poses", "", f"{np.median(r0):.2f}", f"{np.median(t0):.2f}", "", "", ""])
             panels = []
-            for appearance in ("decomposed", "baseline"):
+            for appearance in args.appearances.split(","):
                 fig = fit_figures(problem, train, appearance, args.steps, args.views_per_frame)
                 panels.append(fig["panels"])
                 rows.append([f"fit {appearance}, {args.size}px, {args.steps} steps x 5 frames x {args.views_per_frame} views",
@@ -214,9 +220,8 @@ def main() -> None:
             print(lpips_note)
             if not args.quick:
                 append_results("HOPG rigid fields: step time and synthetic fit (benchmarks/hopg.py)",
-                               table + f"\n\n{lpips_note}. Synthetic box, checker texture, seed 17 (roughness 0.19, "
-                               "specular 0.58), 21 views (4 held out), 5 frames at 30 fps, 600 deg/s peak rotation, "
-                               "tile backend on CPU.")
+                               table + f"\n\n{lpips_note}. {fit_capture}21 views (4 held out), 5 frames at 30 fps, "
+                               "600 deg/s peak rotation, tile backend on CPU.")
         if "job" in parts:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm)",

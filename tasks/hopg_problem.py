@@ -32,6 +32,8 @@ class Problem:
     colours: np.ndarray
     albedo: np.ndarray  # [F, V, H, W, 3] linear in [0, 1]
     object_mask: np.ndarray  # [F, V, H, W] bool
+    roughness: float  # the object's GT material, for the reports
+    specular: float
 
 
 def build_problem(root: Path, size: int, frames: int, n_points: int, seed: int = 17,
@@ -62,4 +64,5 @@ def build_problem(root: Path, size: int, frames: int, n_points: int, seed: int =
     colours = np.full((n_points, 3), 0.5)  # no colour prior: both models learn colour from the images
     return Problem(images, cams.K, cams.world_to_cam, poses, init, points, normals, colours,
                    cap.ground_truth_block("albedo", 0, frames) / 255.0,
-                   cap.ground_truth_block("masks", 0, frames) == 3)
+                   cap.ground_truth_block("masks", 0, frames) == 3, float(gt.attrs["object_roughness"]),
+                   float(gt.attrs["object_specular"]))
