@@ -9,7 +9,6 @@ points (mid-grey colours) and GT poses perturbed by 3 deg / 5 mm. Only what 30 s
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -146,24 +145,6 @@ def test_coarse_to_fine_levels_join_the_loss_only_for_their_steps(problem) -> No
         fit.run(2)
         assert fit.step_index == 2 and fit._coarse_pools() == ()
     assert first_loss[2] > first_loss[0]
-
-
-def test_faded_coarse_levels_fall_linearly_to_zero_over_their_steps(problem) -> None:
-    from models.hopg.fit import SceneFit
-
-    cfg = FitConfig(steps=8, views_per_frame=2, background_splats=0, prune_every=0, backend="tile",
-                    coarse_to_fine_steps=4, coarse_fade=True)
-    fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
-                   problem.normals, problem.colours, TRAIN, cfg)
-    weight = cfg.weights.coarse
-    seen = []
-    for step in range(6):
-        fit.step_index = step
-        seen.append((fit._coarse_weights(cfg.weights).coarse if fit._coarse_pools() else 0.0) / weight)
-    assert seen == pytest.approx([1.0, 0.75, 0.5, 0.25, 0.0, 0.0])
-    fit.config = dataclasses.replace(cfg, coarse_fade=False)
-    fit.step_index = 2
-    assert fit._coarse_weights(cfg.weights).coarse == weight
 
 
 def test_densification_splits_the_splats_with_the_largest_gradients_and_resumes_exactly(problem, tmp_path) -> None:

@@ -82,9 +82,6 @@ class FitConfig:
     ``weights.coarse`` per level) added to the photometric loss; 0: never."""
     coarse_pools: tuple[int, ...] = (4, 8, 16)
     """Block sizes (pixels) of the coarse-to-fine levels."""
-    coarse_fade: bool = False
-    """The levels' weight falls linearly from ``weights.coarse`` to 0 over ``coarse_to_fine_steps``
-    instead of stopping at full weight: the poses hand over to the fine texture gradually."""
     normal_from_step: int = 0
     """First step with the normal-depth consistency term."""
     normal_moves_object_poses: bool = False
@@ -263,8 +260,7 @@ class SceneFit:
             rendered = render_frame(self.obj, self.background, f, self.w2c[views], self.K[views], self.width,
                                     self.height, cfg.backend, hands=self.hands, hand_sides=self.sides_in(f),
                                     posed=frame_posed)
-            loss = photometric_loss(rendered.image, self.target[f, views], self._coarse_weights(w), self.lpips_loss,
-                                    self._coarse_pools())
+            loss = photometric_loss(rendered.image, self.target[f, views], w, self.lpips_loss, self._coarse_pools())
             if w.normal > 0 and self.step_index >= cfg.normal_from_step:
                 out = rendered.output
                 normal = w.normal * normal_depth_consistency(out.normals, out.pgsr_depth, out.alpha, self.K[views])
@@ -340,13 +336,6 @@ class SceneFit:
     def _coarse_pools(self) -> tuple[int, ...]:
         """The coarse-to-fine levels of this step (none once ``coarse_to_fine_steps`` are done)."""
         return tuple(self.config.coarse_pools) if self.step_index < self.config.coarse_to_fine_steps else ()
-
-    def _coarse_weights(self, weights: LossWeights) -> LossWeights:
-        """``weights`` with this step's level weight (faded when ``coarse_fade``)."""
-        cfg = self.config
-        if not cfg.coarse_fade or self.step_index >= cfg.coarse_to_fine_steps:
-            return weights
-        return replace(weights, coarse=weights.coarse * (1.0 - self.step_index / cfg.coarse_to_fine_steps))
 
     def _pose_ramp(self) -> float:
         """Factor on the pose rates this step: 0 -> 1 over ``pose_ramp_steps`` after the warm-up."""
