@@ -71,6 +71,8 @@ class HopgProfile:
     """Steps over which the pose rates rise from 0 after the warm-up (``FitConfig.pose_ramp_steps``)."""
     coarse_to_fine_steps: int = 0
     """Steps from the start with the coarse-to-fine L1 levels (``FitConfig.coarse_to_fine_steps``)."""
+    normal_every: int = 1
+    """The normal-depth term on every n-th step, at n times its weight (``FitConfig.normal_every``)."""
     prune_every: int = 100
     background_splats: int = 1000
     collision_every: int = 0
@@ -93,7 +95,8 @@ class HopgProfile:
         return FitConfig(steps=self.steps, views_per_frame=self.views_per_frame, appearance=appearance,
                          weights=weights or LossWeights(), lr_final_factor=self.lr_final_factor,
                          pose_warmup_steps=self.pose_warmup_steps, pose_ramp_steps=self.pose_ramp_steps,
-                         coarse_to_fine_steps=self.coarse_to_fine_steps, prune_every=self.prune_every,
+                         coarse_to_fine_steps=self.coarse_to_fine_steps, normal_every=self.normal_every,
+                         prune_every=self.prune_every,
                          background_splats=self.background_splats, collision_every=self.collision_every,
                          collision_iterations=self.collision_iterations, collision_self=self.collision_self,
                          backend=self.backend, seed=seed, learning_rates=dict(self.learning_rates))

@@ -147,6 +147,29 @@ def test_coarse_to_fine_levels_join_the_loss_only_for_their_steps(problem) -> No
     assert first_loss[2] > first_loss[0]
 
 
+def test_normal_term_every_nth_step_at_n_times_its_weight(problem) -> None:
+    from dataclasses import replace
+
+    from models.hopg.fit import SceneFit
+
+    cfg = FitConfig(steps=8, views_per_frame=2, background_splats=0, prune_every=0, backend="tile",
+                    normal_from_step=1, normal_every=3)
+    fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+                   problem.normals, problem.colours, TRAIN, cfg)
+    schedule = []
+    for step in range(8):
+        fit.step_index = step
+        schedule.append(fit._normal_this_step())
+    assert schedule == [False, True, False, False, True, False, False, True]
+    first = {}
+    for every in (1, 2):  # same seed, state, batch and views at step 0: only the normal term's weight differs
+        fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
+                       problem.normals, problem.colours, TRAIN, replace(cfg, normal_from_step=0, normal_every=every))
+        first[every] = fit.step()
+    photometric = 2 * first[1] - first[2]
+    assert 0 < photometric < first[1] < first[2]
+
+
 def test_densification_splits_the_splats_with_the_largest_gradients_and_resumes_exactly(problem, tmp_path) -> None:
     from models.hopg.fit import SceneFit
 

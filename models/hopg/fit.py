@@ -84,6 +84,10 @@ class FitConfig:
     """Block sizes (pixels) of the coarse-to-fine levels."""
     normal_from_step: int = 0
     """First step with the normal-depth consistency term."""
+    normal_every: int = 1
+    """The normal-depth term on every n-th step only, at n times its weight (same mean pull).
+    Kept off the poses and hands it costs its own backward pass through the renderer, a third of
+    a cpu-profile job step (RESULTS.md 2026-12-18 19:25)."""
     normal_moves_object_poses: bool = False
     """Let the normal-depth term's gradient reach the object poses. Off: the term shapes the
     canonical splats only. Its pose gradient is biased: at GT poses with the appearance settled
@@ -261,9 +265,10 @@ class SceneFit:
                                     self.height, cfg.backend, hands=self.hands, hand_sides=self.sides_in(f),
                                     posed=frame_posed)
             loss = photometric_loss(rendered.image, self.target[f, views], w, self.lpips_loss, self._coarse_pools())
-            if w.normal > 0 and self.step_index >= cfg.normal_from_step:
+            if self._normal_this_step():
                 out = rendered.output
-                normal = w.normal * normal_depth_consistency(out.normals, out.pgsr_depth, out.alpha, self.K[views])
+                normal = w.normal * cfg.normal_every * normal_depth_consistency(out.normals, out.pgsr_depth, out.alpha,
+                                                                                self.K[views])
                 kept = self._normal_free_tensors(leaves)
                 if kept:
                     self._backward_keeping_grads(normal / len(frames), kept)
@@ -346,6 +351,13 @@ class SceneFit:
 
     def _object_poses_move(self) -> bool:
         return self.config.optimise_poses and self.step_index >= self.config.pose_warmup_steps
+
+    def _normal_this_step(self) -> bool:
+        """Whether this step has the normal-depth term (``normal_from_step``, ``normal_every``)."""
+        cfg = self.config
+        start = cfg.normal_from_step
+        return (cfg.weights.normal > 0 and self.step_index >= start
+                and (self.step_index - start) % cfg.normal_every == 0)
 
     def _normal_free_tensors(self, leaves: dict[str, Tensor]) -> list[Tensor]:
         """The tensors the normal-depth term must not move: the object poses (once they move)
