@@ -111,7 +111,9 @@ PROFILES = {
     # The coarse-to-fine levels for the first 100 steps: 28.12 dB, object 1.62 deg / 2.26 mm, MPVPE
     # 5.34 mm, penetration 0.33 mm against 27.99, 1.62 / 2.61, 5.42, 0.65 without (RESULTS.md,
     # 2026-12-18 16:45).
-    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3, coarse_to_fine_steps=100,
+    # The normal-depth term on every second step (at twice its weight): 3.42 s per step against
+    # 3.93, with the same figures within 0.1 mm (RESULTS.md, 2026-12-18 19:55).
+    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3, coarse_to_fine_steps=100, normal_every=2,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
                                        "hand_pose": 6e-3, "hand_transl": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
