@@ -168,6 +168,8 @@ def test_normal_term_every_nth_step_at_n_times_its_weight(problem) -> None:
         first[every] = fit.step()
     photometric = 2 * first[1] - first[2]
     assert 0 < photometric < first[1] < first[2]
+    with pytest.raises(ValueError, match="normal_every must be >= 1"):
+        FitConfig(normal_every=0)
 
 
 def test_densification_splits_the_splats_with_the_largest_gradients_and_resumes_exactly(problem, tmp_path) -> None:

@@ -130,6 +130,10 @@ class FitConfig:
     seed: int = 0
     """Seed of the batch and view sampling and of the fields' initial weights."""
 
+    def __post_init__(self) -> None:
+        if self.normal_every < 1:
+            raise ValueError(f"FitConfig.normal_every must be >= 1 (every n-th step), got {self.normal_every}")
+
     def to_attrs(self) -> dict:
         return asdict(self)
 
