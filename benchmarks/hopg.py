@@ -16,16 +16,22 @@
    in place of Tet-ARAP (canonical hand volume kept, % of the GT shape's rest volume), and the
    job started from exact inputs (the profile's ceiling: how far poses drift from ground truth).
 
+``--from-gt`` starts the fit at the GT poses (how far the model's own optimum lies from them) and
+``--set KEY=VALUE`` overrides a FitConfig setting of the fit (a schedule variant, one command).
+
 Usage: python benchmarks/hopg.py [--parts step,fit,job] [--ablations] [--quick] [--steps 300] [--size 128]
-       [--views-per-frame 4] [--points 3000] [--threads 1]
+       [--views-per-frame 4] [--points 3000] [--seed 17] [--from-gt] [--set KEY=VALUE ...] [--threads 1]
 Without ``--quick`` the tables are appended to benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +78,9 @@ def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: 
     return build, best
 
 
-def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int, views_per_frame: int) -> dict:
+def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int, views_per_frame: int,
+                on_step=None, **overrides) -> dict:
+    """The rigid fit's figures; ``overrides`` replace the benchmark's FitConfig settings (experiments)."""
     # Appearance settles for a fifth of the run before poses move; every rate decays to 1 %: Adam's
     # steps are ~lr whatever the gradient, so only a small final rate lets poses settle (at 0.1 the
     # pose noise floor from random view subsets was ~1 deg / 1.3 mm even when started at GT).
@@ -83,10 +91,11 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
     cfg = FitConfig(steps=steps, views_per_frame=views_per_frame, appearance=appearance, lr_final_factor=0.01,
                     background_splats=1000, pose_warmup_steps=steps // 5, coarse_to_fine_steps=2 * steps // 3,
                     backend="tile")
+    cfg = replace(cfg, **overrides)
     t0 = time.perf_counter()
     fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
                    problem.normals, problem.colours, train, cfg)
-    fit.run()
+    fit.run(on_step=on_step)
     res = fit.result()
     seconds = time.perf_counter() - t0
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
@@ -112,6 +121,21 @@ def format_regions(regions: dict[str, dict[str, float]]) -> str:
     return ", ".join(f"{name} {r['psnr_db']:.1f} ({100 * r['error_share']:.0f} %)" for name, r in regions.items())
 
 
+def fit_overrides(pairs: list[str]) -> dict:
+    """``KEY=VALUE`` strings -> FitConfig overrides (values as Python literals), refusing unknown keys."""
+    known = {f.name for f in dataclasses.fields(FitConfig)} - {"appearance"}  # that one is --appearances
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in known:
+            raise SystemExit(f"--set {pair!r}: expected KEY=VALUE with KEY a FitConfig setting ({', '.join(sorted(known))})")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value  # a plain string, e.g. appearance=baseline
+    return out
+
+
 JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < before / 2",
                "object_rotation_err_deg_after": "<= 0.5", "object_translation_err_mm_after": "<= 1",
                "max_penetration_mm": "<= 1", "surface_accuracy_mm_median": "<= 2.35 (paper)"}
@@ -120,8 +144,6 @@ JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < be
 def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
              only: str | None = None) -> tuple[list[list[str]], str]:
     """Run the cpu-profile job (and its ablations) on a synthetic capture with two hands."""
-    from dataclasses import replace
-
     from storage.asset_store import AssetStore
     from storage.capture_store import CaptureStore
     from tasks.hopg import PROFILES, run_hopg
@@ -174,6 +196,9 @@ def main() -> None:
     ap.add_argument("--views-per-frame", type=int, default=4)
     ap.add_argument("--points", type=int, default=3000)
     ap.add_argument("--seed", type=int, default=17, help="seed of the fit's synthetic capture (17: strong specular)")
+    ap.add_argument("--from-gt", action="store_true", help="start the fit at the GT poses (the model's ceiling)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a FitConfig setting of the fit part (repeatable)")
     ap.add_argument("--appearances", default="decomposed,baseline", help="appearance models of the fit part")
     ap.add_argument("--step-reps", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
@@ -197,20 +222,25 @@ def main() -> None:
                          f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", "", ""])
         if "fit" in parts:
             problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points, seed=args.seed)
+            overrides = fit_overrides(args.set)
+            if args.from_gt:
+                problem.init_poses = problem.gt_poses.copy()
             fit_capture = (f"Synthetic box, checker texture, seed {args.seed} (roughness {problem.roughness:.2f}, "
                            f"specular {problem.specular:.2f}), ")
             r0, t0 = pose_errors(problem.init_poses, problem.gt_poses)
             rows.append(["initial poses", "", f"{np.median(r0):.2f}", f"{np.median(t0):.2f}", "", "", ""])
             panels = []
             for appearance in args.appearances.split(","):
-                fig = fit_figures(problem, train, appearance, args.steps, args.views_per_frame)
+                fig = fit_figures(problem, train, appearance, args.steps, args.views_per_frame, **overrides)
                 panels.append(fig["panels"])
-                rows.append([f"fit {appearance}, {args.size}px, {args.steps} steps x 5 frames x {args.views_per_frame} views",
+                variant = "".join([", from GT poses" if args.from_gt else ""] + [f", {k}={v}" for k, v in overrides.items()])
+                rows.append([f"fit {appearance}, {args.size}px, {args.steps} steps x 5 frames x {args.views_per_frame} views{variant}",
                              f"{fig['seconds']:.0f} s", f"{fig['rot']:.2f}", f"{fig['trans']:.2f}", f"{fig['psnr']:.2f}",
                              f"{fig['albedo']['aligned']:.2f} ({fig['albedo']['raw']:.2f} raw)", fig["regions"]])
                 lpips_note = fig["lpips"]
             rows.append(["target (issue 6)", "", "<= 0.5", "<= 1", ">= 30", "decomposed > baseline", ""])
-            if not args.quick:  # held-out view 5, frame 2: decomposed (top) and baseline (bottom)
+            if not args.quick and not (args.from_gt or overrides or args.seed != 17):
+                # the benchmark's own fit only; held-out view 5, frame 2: decomposed (top) and baseline (bottom)
                 print(save_panels(panels, Path(__file__).resolve().parents[1] / "docs" / "hopg_rigid_fit.png"))
         if rows:
             header = ["case", "time", "median rot err (deg)", "median trans err (mm)", "held-out PSNR (dB)",
