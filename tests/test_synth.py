@@ -14,7 +14,7 @@ from tasks.ingest import ingest_capture
 from tasks.synth.capture import HAND_ORDER, SynthConfig, write_synthetic_capture
 from tasks.synth.grasp import UnionSDF
 from tasks.synth.motion import object_trajectory, rotation_speed_deg
-from tasks.synth.render import OBJECT
+from tasks.synth.render import CREASE_ANGLE_DEG, OBJECT, corner_normals
 
 
 def synth(tmp_path: Path, name: str = "syn", landing: Path | None = None, **kw):
@@ -184,3 +184,30 @@ def test_bad_object_inputs_are_refused_clearly(tmp_path: Path) -> None:
     (tmp_path / "broken.obj").write_text("this is not a mesh\n")
     with pytest.raises(ValueError, match="broken.obj"):
         make_object(str(tmp_path / "broken.obj"))
+
+
+def test_shading_normals_keep_sharp_edges_and_smooth_curved_surfaces() -> None:
+    # A box's corners are shared by three faces at 90 deg: each face shades with its own normal.
+    box = trimesh.creation.box(extents=(0.07, 0.05, 0.10))
+    normals = corner_normals(box.vertices, box.faces, CREASE_ANGLE_DEG)
+    assert np.allclose(np.einsum("tkd,td->tk", normals, box.face_normals), 1.0, atol=1e-12)
+    # A sphere has no crease: corner normals are the vertex normals, close to the radial direction.
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    normals = corner_normals(sphere.vertices, sphere.faces, CREASE_ANGLE_DEG)
+    radial = sphere.vertices[sphere.faces] / np.linalg.norm(sphere.vertices[sphere.faces], axis=-1, keepdims=True)
+    assert np.einsum("tkd,tkd->tk", normals, radial).min() > 0.999
+    # A cylinder: flat caps, smooth sides (48 sections, 7.5 deg apart) blended across the side faces.
+    cyl = trimesh.creation.cylinder(radius=0.03, height=0.11, sections=48)
+    normals = corner_normals(cyl.vertices, cyl.faces, CREASE_ANGLE_DEG)
+    cap = np.abs(cyl.face_normals[:, 2]) > 0.99
+    assert np.allclose(np.abs(normals[cap, :, 2]), 1.0)
+    side = normals[~cap]
+    assert np.abs(side[..., 2]).max() < 1e-9  # no cap normal leaks into the sides
+    corner_radial = cyl.vertices[cyl.faces[~cap]][..., :2]
+    corner_radial /= np.linalg.norm(corner_radial, axis=-1, keepdims=True)
+    assert np.einsum("tkd,tkd->tk", side[..., :2], corner_radial).min() > 0.999
+    # With no crease (the default, for hands and exported meshes) corners share the vertex normal.
+    smooth = corner_normals(box.vertices, box.faces).reshape(-1, 3)
+    for v in range(len(box.vertices)):
+        at_v = smooth[box.faces.reshape(-1) == v]
+        assert np.allclose(at_v, at_v[0]) and np.all(np.abs(at_v[0]) > 0.2)  # one blended (oblique) normal

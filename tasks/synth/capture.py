@@ -23,7 +23,8 @@ from tasks.synth.grasp import (GraspPlanner, HandTrack, UnionSDF, hand_track, po
                                skin_albedo, surface_point_along)
 from tasks.synth.motion import object_trajectory
 from tasks.synth.objects import PROCEDURAL, SynthObject, make_object
-from tasks.synth.render import LEFT_HAND, OBJECT, RIGHT_HAND, FrameRender, Lighting, Renderer, SceneMesh
+from tasks.synth.render import (CREASE_ANGLE_DEG, LEFT_HAND, OBJECT, RIGHT_HAND, FrameRender, Lighting, Renderer,
+                                SceneMesh)
 from tasks.synth.rig import ring_rig
 
 HAND_ORDER = ("left", "right")
@@ -118,7 +119,7 @@ def scene_meshes(scene: SynthScene, frame: int, hand_vertices: dict[str, np.ndar
     texture = scene.obj.texture.albedo
     meshes = [SceneMesh(np.asarray(mesh.vertices) @ R.T + t, np.asarray(mesh.faces), OBJECT,
                         albedo_fn=lambda p: texture((p - t) @ R), roughness=scene.obj.roughness,
-                        specular=scene.obj.specular)]
+                        specular=scene.obj.specular, crease_deg=CREASE_ANGLE_DEG)]
     for side, (hand, track) in scene.hands.items():
         if track.present[frame]:
             meshes.append(SceneMesh(hand_vertices[side][frame], hand.faces.numpy(),

@@ -1,7 +1,8 @@
 """CPU ray-cast renderer of the synthetic world (open3d RaycastingScene, Embree).
 
 Per pixel centre one ray: the hit gives the class (object / left / right hand / background),
-depth along the camera z axis, the surface point, smooth normal and albedo. Colour in linear
+depth along the camera z axis, the surface point, the shading normal (smooth across faces
+that meet below the mesh's crease angle: a box's edges stay sharp, hands are smooth) and albedo. Colour in linear
 light = albedo x (order-2 SH environment irradiance + a shadowed directional light) + a
 Blinn-Phong highlight of the directional light (per-object roughness and strength), then sRGB
 gamma and optional sensor noise. Lens distortion is honoured by casting rays through the
@@ -89,14 +90,38 @@ class SceneMesh:
     albedo_fn: object = None  # callable(world points [K, 3]) -> [K, 3], for solid textures
     roughness: float = 0.5
     specular: float = 0.05
+    crease_deg: float = 180.0  # shading normals blend faces meeting below this angle (180: all, smooth)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+#: The synthetic objects' crease angle: faces meeting at more than this keep their own normals at
+#: the shared vertex (a box's edges stay sharp); below it the normals are averaged (a cylinder's
+#: sides shade smoothly). Hands (and meshes by default) shade smoothly everywhere.
+CREASE_ANGLE_DEG = 40.0
+
+
+def corner_normals(vertices: np.ndarray, faces: np.ndarray, crease_deg: float = 180.0) -> np.ndarray:
+    """Shading normal at each face corner, [T, 3, 3]: the area-weighted mean of the normals of the
+    faces around that corner's vertex that lie within ``crease_deg`` of the corner's own face.
+
+    Plain per-vertex averaging rounds every edge: a box's 8 shared corners get diagonal normals, so
+    its faces shade like a blob's and their highlights sit where no flat face would put them.
+    """
     fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
+    unit = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-20)
+    corner_vertex = faces.reshape(-1)  # corner c = 3 f + k
+    order = np.argsort(corner_vertex, kind="stable")
+    degree = np.bincount(corner_vertex, minlength=len(vertices))
+    start = np.cumsum(degree) - degree
+    incident_face = order // 3  # faces around each vertex, grouped by vertex
+    counts = degree[corner_vertex]
+    corner = np.repeat(np.arange(len(corner_vertex)), counts)
+    offset = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    other = incident_face[start[corner_vertex[corner]] + offset]
+    keep = np.einsum("nd,nd->n", unit[corner // 3], unit[other]) >= np.cos(np.radians(crease_deg))
+    out = np.zeros((len(corner_vertex), 3))
+    np.add.at(out, corner[keep], fn[other[keep]])
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-20)
+    return out.reshape(-1, 3, 3)
 
 
 @dataclass
@@ -152,8 +177,7 @@ class Renderer:
                 continue
             faces = m.faces[pid[idx[sel]]]
             w = np.stack([1 - uv[idx[sel]].sum(1), uv[idx[sel], 0], uv[idx[sel], 1]], axis=1)
-            vn = vertex_normals(m.vertices, m.faces)
-            n = np.einsum("nk,nkd->nd", w, vn[faces])
+            n = np.einsum("nk,nkd->nd", w, corner_normals(m.vertices, m.faces, m.crease_deg)[pid[idx[sel]]])
             normals[sel] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
             label[idx[sel]] = m.label
             if m.vertex_albedo is not None:
