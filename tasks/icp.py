@@ -144,8 +144,12 @@ def remove_degenerate_motion(init: np.ndarray, est: np.ndarray, H: np.ndarray, c
     """
     lam, vec = np.linalg.eigh(H)
     ratio = lam / max(lam[-1], 1e-18)
-    weak = vec[:3, 0]
-    weak = weak / max(np.linalg.norm(weak), 1e-12)
+    # The weak rotation axis: the rotation part with the most weight in the eigenvectors tied with the
+    # weakest. A tie (a cylinder: spin about and slide along its axis) lets eigh return any basis of
+    # it, and the first vector alone may then be a pure translation.
+    tied = vec[:3, ratio <= ratio[0] + 1e-9]
+    u, sv, _ = np.linalg.svd(tied, full_matrices=False)
+    weak = u[:, 0] if sv[0] > 1e-12 else np.zeros(3)  # zero: the weakest direction is a pure translation
     bad = degenerate_directions(ratio, threshold, isolation)
     if not bad.any():
         return est, ratio, weak
