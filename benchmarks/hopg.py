@@ -28,10 +28,9 @@ from __future__ import annotations
 
 import argparse
 import ast
-import dataclasses
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +78,7 @@ def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: 
 
 
 def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int, views_per_frame: int,
-                on_step=None, **overrides) -> dict:
+                **overrides) -> dict:
     """The rigid fit's figures; ``overrides`` replace the benchmark's FitConfig settings (experiments)."""
     # Appearance settles for a fifth of the run before poses move; every rate decays to 1 %: Adam's
     # steps are ~lr whatever the gradient, so only a small final rate lets poses settle (at 0.1 the
@@ -95,7 +94,7 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
     t0 = time.perf_counter()
     fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
                    problem.normals, problem.colours, train, cfg)
-    fit.run(on_step=on_step)
+    fit.run()
     res = fit.result()
     seconds = time.perf_counter() - t0
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
@@ -123,7 +122,7 @@ def format_regions(regions: dict[str, dict[str, float]]) -> str:
 
 def fit_overrides(pairs: list[str]) -> dict:
     """``KEY=VALUE`` strings -> FitConfig overrides (values as Python literals), refusing unknown keys."""
-    known = {f.name for f in dataclasses.fields(FitConfig)} - {"appearance"}  # that one is --appearances
+    known = {f.name for f in fields(FitConfig)} - {"appearance"}  # that one is --appearances
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
@@ -132,7 +131,7 @@ def fit_overrides(pairs: list[str]) -> dict:
         try:
             out[key] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
-            out[key] = value  # a plain string, e.g. appearance=baseline
+            out[key] = value  # a plain string, e.g. backend=dense
     return out
 
 
