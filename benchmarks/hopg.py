@@ -102,7 +102,8 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
     rot, trans = pose_errors(res.poses, problem.gt_poses)
     with torch.no_grad():
         pred = torch.stack([render_frame(res.object_field, res.background, f, w2c[HELD_OUT], K[HELD_OUT],
-                                         problem.images.shape[3], problem.images.shape[2]).image.clamp(0, 1)
+                                         problem.images.shape[3], problem.images.shape[2],
+                                         antialias=cfg.antialias).image.clamp(0, 1)
                             for f in range(len(problem.images))])
     labels = 3 * torch.as_tensor(problem.object_mask[:, HELD_OUT]).long()
     target = t(problem.images[:, HELD_OUT]) / 255.0
@@ -110,7 +111,7 @@ def fit_figures(problem: Problem, train: list[int], appearance: str, steps: int,
     return {"rot": float(np.median(rot)), "trans": float(np.median(trans)), "regions": format_regions(regions),
             "psnr": psnr(pred, target),
             "albedo": albedo_psnr(res.object_field, t(problem.albedo), torch.as_tensor(problem.object_mask),
-                                  w2c, K, HELD_OUT),
+                                  w2c, K, HELD_OUT, antialias=cfg.antialias),
             "seconds": seconds, "lpips": res.lpips, "pruned": res.pruned,
             "panels": scene_panels(fit, 2, HELD_OUT[1], problem.albedo[2, HELD_OUT[1]])}
 

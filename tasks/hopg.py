@@ -88,6 +88,8 @@ class HopgProfile:
     tsdf_voxel_m: float = 0.002
     tsdf_frame_stride: int = 3
     backend: str = "auto"
+    antialias: bool = True
+    """Low-pass compensation of sub-pixel surfels (``FitConfig.antialias``)."""
     learning_rates: dict[str, float] = field(default_factory=dict)
     """Overrides of the default Adam rates (``optim.default_learning_rates``, ``hands.hand_learning_rates``)."""
 
@@ -99,7 +101,8 @@ class HopgProfile:
                          prune_every=self.prune_every,
                          background_splats=self.background_splats, collision_every=self.collision_every,
                          collision_iterations=self.collision_iterations, collision_self=self.collision_self,
-                         backend=self.backend, seed=seed, learning_rates=dict(self.learning_rates))
+                         backend=self.backend, antialias=self.antialias, seed=seed,
+                         learning_rates=dict(self.learning_rates))
 
 
 PROFILES = {
@@ -316,7 +319,8 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
         preds, targets = [], []
         for f in range(F):
             r = render_frame(fit.obj, fit.background, f, fit.w2c[held_out], fit.K[held_out], fit.width, fit.height,
-                             fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f))
+                             fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f),
+                             antialias=fit.config.antialias)
             preds.append(r.image.clamp(0, 1))
             targets.append(fit.target[f, held_out])
             renders[f] = (r.image.clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
@@ -415,7 +419,7 @@ def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, he
         labels = capture.ground_truth_block("masks", 0, fit.n_frames, held_out)
         for f in range(fit.n_frames):
             preds.append(render_reflectance(fit.obj, f, fit.w2c[held_out], fit.K[held_out], fit.width, fit.height,
-                                            fit.config.backend).color)
+                                            fit.config.backend, antialias=fit.config.antialias).color)
         pred = torch.stack(preds).cpu()
         target = torch.as_tensor(albedo, dtype=torch.float32)
         mask = torch.as_tensor(labels == OBJECT_LABEL)
@@ -432,7 +436,8 @@ def object_mesh_from_fit(fit: SceneFit, inputs: HopgInputs, prof: HopgProfile) -
     mask = np.zeros_like(depth)
     views = list(range(len(inputs.K)))
     for f in frames:
-        r = render_frame(fit.obj, None, int(f), fit.w2c[views], fit.K[views], fit.width, fit.height, fit.config.backend)
+        r = render_frame(fit.obj, None, int(f), fit.w2c[views], fit.K[views], fit.width, fit.height, fit.config.backend,
+                         antialias=fit.config.antialias)
         alpha = r.output.alpha.cpu().numpy()
         depth[f] = np.where(alpha > 0.5, r.output.median_depth.cpu().numpy(), 0.0)
         mask[f] = alpha

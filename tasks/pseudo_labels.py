@@ -131,7 +131,8 @@ def render_pseudo_labels(fit: SceneFit, config: PseudoLabelConfig = PseudoLabelC
     backend = fit.config.backend
     for f in range(F):
         sides = fit.sides_in(f)
-        fg = render_frame(fit.obj, None, f, fit.w2c, fit.K, W, H, backend, hands=fit.hands, hand_sides=sides).output
+        fg = render_frame(fit.obj, None, f, fit.w2c, fit.K, W, H, backend, hands=fit.hands, hand_sides=sides,
+                          antialias=fit.config.antialias).output
         alpha = fg.alpha
         label = fg.label_alpha[..., BACKGROUND_LABEL + 1:].argmax(-1) + BACKGROUND_LABEL + 1
         cls = torch.where(alpha > config.foreground_alpha, label, torch.zeros_like(label))
@@ -141,7 +142,7 @@ def render_pseudo_labels(fit: SceneFit, config: PseudoLabelConfig = PseudoLabelC
         masks[:, f] = cls.to(torch.uint8).cpu().numpy()
         depth[:, f] = d.float().cpu().numpy()
         full = render_frame(fit.obj, fit.background, f, fit.w2c, fit.K, W, H, backend, hands=fit.hands,
-                            hand_sides=sides)
+                            hand_sides=sides, antialias=fit.config.antialias)
         frame_psnr[f] = psnr(full.image.clamp(0, 1), fit.target[f])
     betas = np.zeros((2, 10), np.float32)
     pose = np.zeros((F, 2, 16, 3), np.float32)

@@ -111,3 +111,38 @@ def test_bbox_keeps_every_contributing_pixel() -> None:
     dense = render(*args, w2c, K, W, H, backend="dense")
     assert (tile.alpha - dense.alpha).abs().max() < 1e-12
     assert (dense.alpha > 0).sum() > 50
+
+
+def test_antialias_keeps_the_alpha_mass_of_a_tiny_splat() -> None:
+    """With ``antialias`` a sub-pixel splat's low-pass disk is scaled by sqrt(det S) / (1/2) (S its
+    pixel covariance), so its alpha mass is its true footprint's, o 2 pi sqrt(det S), not the
+    low-pass disk's o 2 pi / 2; a splat pixels wide keeps its alpha exactly."""
+    theta, scales, mean, opacity = 0.3, (0.004, 0.006), (0.031, 0.017, 2.0), 0.9  # 0.12 x 0.135 px
+    w2c, K = _camera()
+    aa = render(*_facing_splat(theta, scales, mean, opacity), w2c, K, W, H, backend="tile", antialias=True)
+    centre, cov = _analytic_ellipse(theta, scales, mean)
+    factor = torch.linalg.det(cov).sqrt() / 0.5
+    xs, ys = _pixel_grid()
+    expected = opacity * factor * torch.exp(-((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2))
+    expected = torch.where(expected >= ALPHA_MIN, expected, torch.zeros_like(expected))
+    assert (aa.alpha[0] - expected).abs().max() < 1e-9
+    true_mass = opacity * 2 * math.pi * torch.linalg.det(cov).sqrt()
+    assert abs(float(opacity * factor * math.pi / true_mass) - 1.0) < 1e-12  # before the 1/255 cut
+    plain = render(*_facing_splat(theta, scales, mean, opacity), w2c, K, W, H, backend="tile")
+    assert plain.alpha.sum() > 10 * true_mass  # without it the low-pass dilates the splat
+    big = _facing_splat(0.6, (0.2, 0.1), (0.05, -0.03, 2.0), 0.8)
+    assert torch.equal(render(*big, w2c, K, W, H, backend="tile", antialias=True).alpha, render(*big, w2c, K, W, H).alpha)
+
+
+def test_antialias_fades_an_edge_on_splat_with_finite_gradients() -> None:
+    """Seen exactly edge-on a surfel has no area: with ``antialias`` it vanishes, and the
+    gradients through the compensation stay finite."""
+    w2c, K = _camera()
+    edge_on = torch.tensor([[math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0]], dtype=torch.float64)  # normal along x
+    means, _, scales, opacities, colours, labels = _facing_splat(0.0, (0.2, 0.1), (0.0, 0.0, 2.0), 0.8)
+    params = [t.clone().requires_grad_(True) for t in (means, edge_on, scales, opacities)]
+    out = render(*params, colours, labels, w2c, K, W, H, backend="tile", antialias=True)
+    assert float(out.alpha.max()) < 1e-6
+    assert float(render(means, edge_on, scales, opacities, colours, labels, w2c, K, W, H).alpha.max()) > 0.5
+    grads = torch.autograd.grad(out.alpha.sum() + 0.0 * sum(p.sum() for p in params), params, allow_unused=True)
+    assert all(g is None or torch.isfinite(g).all() for g in grads)

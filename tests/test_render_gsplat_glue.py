@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import sys
 import types
+from dataclasses import replace
 
 import pytest
 import torch
 
 from models.hopg.render import gsplat_backend, render
+from models.hopg.render.geometry import lowpass_compensation
 from models.hopg.render.scenes import sphere_scene
 
 
@@ -71,3 +73,14 @@ def test_gsplat_glue_matches_tile(fake_gsplat: None) -> None:
     assert rel.median() < 1e-5
     assert (rel < 1e-3).float().mean() > 0.9
     assert rel.max() < 0.2
+
+
+def test_gsplat_glue_renders_per_view_opacities_view_by_view(fake_gsplat: None) -> None:
+    scene = sphere_scene(2000, 3, 40, 32, dtype=torch.float32)
+    inputs = gsplat_backend.prepare_inputs(*scene.args(), background=0.2)
+    inputs = replace(inputs, opacities=inputs.opacities * lowpass_compensation(inputs))  # as render(antialias=True)
+    via = gsplat_backend.render_gsplat(inputs)
+    ref = render(*scene.args(), background=0.2, backend="tile", antialias=True)
+    for name in ("color", "alpha", "depth", "label_alpha"):
+        assert (getattr(via, name) - getattr(ref, name)).abs().max() < 1e-5, name
+    assert via.alpha.shape[0] == 3

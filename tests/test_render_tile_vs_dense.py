@@ -68,3 +68,21 @@ def test_checkpointed_batches_match() -> None:
         assert torch.equal(getattr(a, name), getattr(b, name)), name
     for x, y in zip(ga, gb):
         assert (x - y).abs().max() <= 1e-12
+
+
+def test_antialiased_tile_equals_dense_with_equal_gradients() -> None:
+    """Per-view opacities (the low-pass compensation) take the same path through both backends."""
+    scene = random_scene(120, num_views=2, width=24, height=20, seed=6, dtype=torch.float64)
+    params = [p.clone().requires_grad_(True) for p in scene.params()]
+    outs, grads = {}, {}
+    for backend in ("tile", "dense"):
+        out = outs[backend] = render(*params, *scene.args()[5:], backend=backend, tile_size=8, antialias=True)
+        loss = sum((getattr(out, k) * (1.0 + i)).sum() for i, k in enumerate(MAPS))
+        grads[backend] = torch.autograd.grad(loss, params)
+    for name in MAPS:
+        assert (getattr(outs["tile"], name) - getattr(outs["dense"], name)).abs().max() <= 1e-5, name
+    plain = render(*scene.args(), backend="tile")
+    assert outs["tile"].alpha.sum() < plain.alpha.sum()  # the compensation did something
+    for g_tile, g_dense in zip(grads["tile"], grads["dense"]):
+        assert torch.isfinite(g_tile).all()
+        assert (g_tile - g_dense).abs().max() <= 1e-8 * max(1.0, float(g_dense.abs().max()))

@@ -47,26 +47,38 @@ REGIONS = {"background": (0,), "hands": (1, 2), "object": (3,)}
 
 
 @torch.no_grad()
+def region_masks(labels: Tensor) -> dict[str, Tensor]:
+    """Pixel regions of ground-truth labels: "background", "hands", "object" (each without its
+    boundary) and "edges", the pixels with another class in their 3x3 neighbourhood.
+
+    Args:
+        labels: Ground-truth class per pixel (0 background, 1/2 hands, 3 object). [..., H, W]
+    Returns: bool masks [B, H, W] (leading dims flattened).
+    """
+    lab = labels.to(torch.float32).reshape(-1, 1, *labels.shape[-2:])
+    hi = torch.nn.functional.max_pool2d(lab, 3, 1, 1)[:, 0]
+    lo = -torch.nn.functional.max_pool2d(-lab, 3, 1, 1)[:, 0]
+    edges = hi != lo
+    lab = lab[:, 0]
+    regions = {name: torch.isin(lab, torch.tensor(ids, dtype=lab.dtype, device=lab.device)) & ~edges
+               for name, ids in REGIONS.items()}
+    regions["edges"] = edges
+    return regions
+
+
+@torch.no_grad()
 def error_by_region(pred: Tensor, target: Tensor, labels: Tensor) -> dict[str, dict[str, float]]:
-    """Where the squared error of rendered images lies: per region, its PSNR, its share of the
-    total error and its share of the pixels. Pixels on a class boundary (a 3x3 neighbour of
-    another class) form their own region, "edges", so blur at silhouettes is not charged to
-    the background or the object.
+    """Where the squared error of rendered images lies: per region (:func:`region_masks`), its
+    PSNR, its share of the total error and its share of the pixels. Boundary pixels form their
+    own region, "edges", so blur at silhouettes is not charged to the background or the object.
 
     Args:
         pred, target: Images in [0, 1]. [..., H, W, 3]
         labels: Ground-truth class per pixel (0 background, 1/2 hands, 3 object). [..., H, W]
     """
     err = ((pred - target) ** 2).mean(-1).flatten(0, -3)
-    lab = labels.to(torch.float32).reshape(err.shape)[:, None]
-    hi = torch.nn.functional.max_pool2d(lab, 3, 1, 1)[:, 0]
-    lo = -torch.nn.functional.max_pool2d(-lab, 3, 1, 1)[:, 0]
-    edges = hi != lo
-    lab = lab[:, 0]
+    regions = region_masks(labels)
     total = err.sum().clamp_min(1e-20)
-    regions = {name: torch.isin(lab, torch.tensor(ids, dtype=lab.dtype, device=lab.device)) & ~edges
-               for name, ids in REGIONS.items()}
-    regions["edges"] = edges
     out = {}
     for name, m in regions.items():
         if m.any():
@@ -78,7 +90,7 @@ def error_by_region(pred: Tensor, target: Tensor, labels: Tensor) -> dict[str, d
 
 @torch.no_grad()
 def heldout_psnr(obj: ObjectField, background: BackgroundField | None, images: Tensor, world_to_cam: Tensor,
-                 K: Tensor, views: list[int], backend: Backend = "auto") -> float:
+                 K: Tensor, views: list[int], backend: Backend = "auto", antialias: bool = True) -> float:
     """PSNR (dB) of rendered vs captured display images over all frames and ``views``.
 
     Args:
@@ -87,7 +99,8 @@ def heldout_psnr(obj: ObjectField, background: BackgroundField | None, images: T
     H, W = images.shape[2:4]
     preds, targets = [], []
     for f in range(images.shape[0]):
-        preds.append(render_frame(obj, background, f, world_to_cam[views], K[views], W, H, backend).image)
+        preds.append(render_frame(obj, background, f, world_to_cam[views], K[views], W, H, backend,
+                                  antialias=antialias).image)
         targets.append(images[f, views])
     return psnr(torch.stack(preds), torch.stack(targets))
 
@@ -102,7 +115,7 @@ def _scale_aligned(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
 
 @torch.no_grad()
 def albedo_psnr(obj: ObjectField, albedo: Tensor, masks: Tensor, world_to_cam: Tensor, K: Tensor,
-                views: list[int], backend: Backend = "auto") -> dict[str, float]:
+                views: list[int], backend: Backend = "auto", antialias: bool = True) -> dict[str, float]:
     """PSNR of the rendered reflectance against ground-truth linear albedo, on object pixels.
 
     Albedo and light trade a global factor per channel, so besides the raw PSNR we report
@@ -113,7 +126,7 @@ def albedo_psnr(obj: ObjectField, albedo: Tensor, masks: Tensor, world_to_cam: T
         masks: Object pixels. [F, V, H, W] bool
     """
     H, W = albedo.shape[2:4]
-    preds = torch.stack([render_reflectance(obj, f, world_to_cam[views], K[views], W, H, backend).color
+    preds = torch.stack([render_reflectance(obj, f, world_to_cam[views], K[views], W, H, backend, antialias=antialias).color
                          for f in range(albedo.shape[0])])
     target = albedo[:, views]
     mask = masks[:, views]

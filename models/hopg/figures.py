@@ -108,9 +108,9 @@ def _render_and_reflectance(fit, frame: int, view: int):
     w2c, K = _camera(fit, view)
     hands, sides = fit.hands, _hand_sides(fit, frame)
     rendered = render_frame(fit.obj, fit.background, frame, w2c, K, fit.width, fit.height, fit.config.backend,
-                            hands=hands, hand_sides=sides)
+                            hands=hands, hand_sides=sides, antialias=fit.config.antialias)
     reflectance = render_reflectance(fit.obj, frame, w2c, K, fit.width, fit.height, fit.config.backend,
-                                     hands=hands, hand_sides=sides)
+                                     hands=hands, hand_sides=sides, antialias=fit.config.antialias)
     return rendered.image[0], reflectance
 
 
@@ -146,7 +146,7 @@ def _specular_tile(fit, frame: int, view: int, factor: int) -> np.ndarray:
         return _tile(np.zeros((fit.height, fit.width, 3), np.uint8), factor, "specular: n/a (baseline)")
     w2c, K = _camera(fit, view)
     out = render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, w2c, K, fit.width, fit.height,
-                 backend=fit.config.backend)
+                 backend=fit.config.backend, antialias=fit.config.antialias)
     return _tile(_to_bgr(linear_to_display(out.color[0])), factor, "specular")
 
 

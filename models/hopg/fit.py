@@ -127,6 +127,12 @@ class FitConfig:
     """Local LPIPS weights file; LPIPS is off (and reported so) without it."""
     backend: Backend = "auto"
     """Renderer backend."""
+    antialias: bool = True
+    """Render with the low-pass compensation (``render.geometry.lowpass_compensation``). Without
+    it, sub-pixel surfels dilate the silhouettes and the poses drift away from the cameras (which
+    makes the object smaller on screen). With it, the benchmark rigid fit reaches 0.32 deg /
+    0.74 mm against 0.345 / 1.01, and the cpu-profile job's object reaches 1.43 deg / 1.43 mm
+    against 1.51 / 2.35 (RESULTS.md, 2026-12-19 22:40 and 22:55)."""
     seed: int = 0
     """Seed of the batch and view sampling and of the fields' initial weights."""
 
@@ -267,7 +273,7 @@ class SceneFit:
                                                       for s, out in posed.items()}
             rendered = render_frame(self.obj, self.background, f, self.w2c[views], self.K[views], self.width,
                                     self.height, cfg.backend, hands=self.hands, hand_sides=self.sides_in(f),
-                                    posed=frame_posed)
+                                    posed=frame_posed, antialias=cfg.antialias)
             loss = photometric_loss(rendered.image, self.target[f, views], w, self.lpips_loss, self._coarse_pools())
             if self._normal_this_step():
                 out = rendered.output

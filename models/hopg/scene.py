@@ -35,7 +35,7 @@ class FrameRender:
 
 def render_frame(obj: ObjectField, background: BackgroundField | None, frame: int, world_to_cam: Tensor,
                  K: Tensor, width: int, height: int, backend: Backend = "auto", hands: HandField | None = None,
-                 hand_sides: tuple[str, ...] | None = None, posed=None) -> FrameRender:
+                 hand_sides: tuple[str, ...] | None = None, posed=None, antialias: bool = True) -> FrameRender:
     """Render frame ``frame`` of the object (posed), the hands (if given) and the static background in V views.
 
     A background with fixed geometry is composited as a precomputed backdrop under the scene
@@ -47,6 +47,7 @@ def render_frame(obj: ObjectField, background: BackgroundField | None, frame: in
         world_to_cam: [V, 4, 4]; K: [V, 3, 3] (same dtype/device as the fields).
         hand_sides: The hands present in this frame (default: all of the field's).
         posed: ``hands.posed([frame])`` when the caller has it already.
+        antialias: Render with the low-pass compensation (``render(..., antialias=True)``).
     """
     centres = camera_centres(world_to_cam)
     parts = [obj.splats(frame, centres)]
@@ -61,17 +62,17 @@ def render_frame(obj: ObjectField, background: BackgroundField | None, frame: in
             parts.append(background.splats(len(world_to_cam)))
     s = Splats.cat(parts)
     out = render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, world_to_cam, K,
-                 width, height, backend=backend, backdrop=backdrop)
+                 width, height, backend=backend, backdrop=backdrop, antialias=antialias)
     return FrameRender(out, linear_to_display(out.color))
 
 
 def render_reflectance(obj: ObjectField, frame: int, world_to_cam: Tensor, K: Tensor, width: int, height: int,
                        backend: Backend = "auto", hands: HandField | None = None,
-                       hand_sides: tuple[str, ...] | None = None) -> RenderOutput:
+                       hand_sides: tuple[str, ...] | None = None, antialias: bool = True) -> RenderOutput:
     """Render the view-independent reflectance (linear albedo) of the object (and hands) on black, V views."""
     s = obj.reflectance_splats(frame, len(world_to_cam))
     if hands is not None and (hand_sides is None or hand_sides):
         s = Splats.cat([s, hands.reflectance_splats(frame, len(world_to_cam), sides=hand_sides)])
     return render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, world_to_cam, K,
-                  width, height, backend=backend)
+                  width, height, backend=backend, antialias=antialias)
 

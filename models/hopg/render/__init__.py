@@ -10,12 +10,14 @@ One entry point, :func:`render`, with interchangeable backends:
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Literal
 
 import torch
 from torch import Tensor
 
 from .dense import render_dense
+from .geometry import lowpass_compensation
 from .gsplat_backend import GsplatUnavailableError, gsplat_available, render_gsplat
 from .tile import render_tile
 from .types import NUM_LABELS, RenderInputs, RenderOutput, prepare_inputs
@@ -54,6 +56,7 @@ def render(
     max_pairs: int | None = None,
     checkpoint_batches: bool | None = None,
     backdrop: Tensor | None = None,
+    antialias: bool = False,
 ) -> RenderOutput:
     """Render V views of N surfels; differentiable w.r.t. all float inputs.
 
@@ -62,7 +65,7 @@ def render(
         quats: Rotations as quaternions (w, x, y, z); normalised here. The rotated
             x/y axes are the tangent axes, z the normal. [N, 4]
         scales: Standard deviations along the two tangent axes, metres. [N, 2]
-        opacities: Opacities in [0, 1]. [N]
+        opacities: Opacities in [0, 1]. [N] or [V, N]
         colors: Features to blend (RGB or any C channels); per view if the
             appearance is view dependent. [N, C] or [V, N, C]
         labels: Segmentation label per splat (0 background, 1 left hand,
@@ -82,6 +85,9 @@ def render(
         backdrop: Raw sums of splats behind all of these (e.g. a static background from
             ``tile.static_backdrop``), composited under them: [V, H, W, C + 3 + L + 6].
             Tile and dense backends only.
+        antialias: Scale each splat's opacity per view by ``geometry.lowpass_compensation``,
+            so sub-pixel and edge-on surfels do not dilate silhouettes (after Mip-Splatting's
+            compensation of the 2DGS low-pass). Same result on every backend.
 
     Returns:
         :class:`RenderOutput` with [V, H, W(, ...)] maps: color, alpha, depth,
@@ -92,6 +98,8 @@ def render(
         means, quats, scales, opacities, colors, labels, world_to_cam, K, width, height,
         background, near, far, num_labels, backdrop,
     )
+    if antialias:
+        inp = replace(inp, opacities=inp.opacities * lowpass_compensation(inp))
     chosen = resolve_backend(backend, means.device)
     if chosen == "gsplat" and backdrop is not None:
         raise ValueError("the gsplat backend takes no backdrop: render the background splats with the others")

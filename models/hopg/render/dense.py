@@ -43,7 +43,7 @@ def render_dense(inp: RenderInputs, max_pairs: int = 1 << 21) -> RenderOutput:
         args = (
             proj.T[v, ids],
             proj.means2d[v, ids],
-            inp.opacities[ids],
+            inp.opacities[v, ids],
             proj.depth_row[v, ids],
             proj.ray_normal[v, ids],
             feats[v, ids],

@@ -102,7 +102,7 @@ def project_splats(inp: RenderInputs) -> ProjectedSplats:
         valid = (
             (depths > inp.near)
             & (depths < inp.far)
-            & (inp.opacities >= ALPHA_MIN)[None, :]
+            & (inp.opacities >= ALPHA_MIN)
             & (x_lo <= x_hi)
             & (y_lo <= y_hi)
         )
@@ -134,11 +134,11 @@ def splat_bbox(T: Tensor, means2d: Tensor, opacities: Tensor) -> Tensor:
     Args:
         T: Splat-to-screen homogeneous maps. [V, N, 3, 3]
         means2d: Projected centres. [V, N, 2]
-        opacities: [N]
+        opacities: [V, N]
     Returns:
         (x_min, x_max, y_min, y_max) in pixels. [V, N, 4]
     """
-    k2 = 2.0 * torch.log((opacities * 255.0).clamp_min(1.0))[None, :]
+    k2 = 2.0 * torch.log((opacities * 255.0).clamp_min(1.0))
     r0, r1, r2 = T[..., 0, :], T[..., 1, :], T[..., 2, :]
     diag = torch.stack([k2, k2, -torch.ones_like(k2)], dim=-1)
 
@@ -219,3 +219,35 @@ def surfel_alpha(
     alpha = torch.where(keep, alpha.clamp(max=ALPHA_MAX), 0.0)
     z = torch.where(keep, z, 1.0)
     return alpha, z
+
+
+def lowpass_compensation(inp: RenderInputs) -> Tensor:
+    """Per-(view, splat) opacity factor that keeps sub-pixel surfels from dilating. [V, N]
+
+    The 2DGS low-pass gives every splat at least a sigma = 0.7 px footprint at full opacity, so a
+    surfel smaller than a pixel, or one seen edge-on at a silhouette, covers more of the image
+    than its surface does: at 96-128 px the rendered object alpha was ~1.3x the true silhouette
+    area, and the fit paid for that margin by moving the object away from the cameras
+    (RESULTS.md, 2026-12-19 22:20). In the spirit of Mip-Splatting's compensation of its 2D
+    filter, the opacity is scaled by ``min(1, sqrt(det S) / s)``: S the surfel's screen
+    covariance (affine projection at its centre, px^2) and s = ``LOWPASS_VAR``. A surfel whose
+    footprint falls back to the low-pass disk then keeps the alpha mass of its own footprint
+    (o 2 pi sqrt(det S)); one at least as large as the disk, which 2DGS's max() leaves
+    undilated, is untouched (Mip-Splatting's sqrt(det S / det(S + sI)) is made for a
+    convolution and would dim a 2-px splat by 5 %). Edge-on surfels (det S = 0) vanish.
+    """
+    R, t = inp.world_to_cam[:, :3, :3], inp.world_to_cam[:, :3, 3]
+    mu = torch.einsum("vij,nj->vni", R, inp.means) + t[:, None]  # [V, N, 3]
+    z = mu[..., 2].clamp_min(inp.near)
+    rot = quat_to_rotmat(inp.quats)  # [N, 3, 3]
+    fx, fy = inp.K[:, 0, 0, None], inp.K[:, 1, 1, None]
+
+    def screen(axis: Tensor) -> Tensor:  # Jacobian of the projection times a world tangent vector [N, 3]
+        a = torch.einsum("vij,nj->vni", R, axis)
+        return torch.stack([fx * (a[..., 0] - mu[..., 0] / z * a[..., 2]) / z,
+                            fy * (a[..., 1] - mu[..., 1] / z * a[..., 2]) / z], dim=-1)
+
+    a = screen(rot[:, :, 0] * inp.scales[:, :1])
+    b = screen(rot[:, :, 1] * inp.scales[:, 1:])
+    root_det = (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]).abs()  # sqrt(det S) without a sqrt at 0
+    return (root_det / LOWPASS_VAR).clamp(max=1.0)

@@ -32,6 +32,7 @@ CUDA kernel rather than 2DGS's squared one.
 from __future__ import annotations
 
 import importlib.util
+from dataclasses import fields, replace
 
 import torch
 from torch import Tensor
@@ -61,6 +62,11 @@ def render_gsplat(inp: RenderInputs, tile_size: int = 16) -> RenderOutput:
             f"gsplat_installed={importlib.util.find_spec('gsplat') is not None}); "
             "use backend='tile' on the CPU"
         )
+    if inp.num_views > 1 and inp.opacities.stride(0) != 0:
+        # rasterization_2dgs takes one opacity per splat; per-view opacities (the low-pass
+        # compensation) are rendered one view at a time.
+        outs = [render_gsplat(_one_view(inp, i), tile_size) for i in range(inp.num_views)]
+        return RenderOutput(**{f.name: torch.cat([getattr(o, f.name) for o in outs]) for f in fields(RenderOutput)})
     from gsplat import rasterization_2dgs
 
     v, n, c, nl = inp.num_views, inp.num_splats, inp.num_channels, inp.num_labels
@@ -83,7 +89,7 @@ def render_gsplat(inp: RenderInputs, tile_size: int = 16) -> RenderOutput:
         means=inp.means.to(f32),
         quats=inp.quats.to(f32),
         scales=scales3.to(f32),
-        opacities=inp.opacities.to(f32),
+        opacities=inp.opacities[0].to(f32),
         colors=feats.to(f32),
         viewmats=inp.world_to_cam.to(f32),
         Ks=Ks.to(f32),
@@ -121,6 +127,12 @@ def render_gsplat(inp: RenderInputs, tile_size: int = 16) -> RenderOutput:
         label_alpha=colors[..., c : c + nl],
         visible=visible.reshape(v, n),
     )
+
+
+def _one_view(inp: RenderInputs, i: int) -> RenderInputs:
+    """The inputs of view ``i`` alone."""
+    return replace(inp, opacities=inp.opacities[i:i + 1], colors=inp.colors[i:i + 1], world_to_cam=inp.world_to_cam[i:i + 1],
+                   K=inp.K[i:i + 1], background=inp.background[i:i + 1])
 
 
 def _pixel_rays(inp: RenderInputs) -> Tensor:

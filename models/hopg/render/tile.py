@@ -256,7 +256,7 @@ def _ray_norms(kinv: Tensor, pix: Tensor) -> Tensor:
 
 
 def _pack_params(proj: ProjectedSplats, opacities: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-(view, splat) parameters, flattened to V * N rows.
+    """Per-(view, splat) parameters (``opacities`` [V, N]), flattened to V * N rows.
 
     Returns:
         lin: [V * N, 3, 6]; row r multiplies pixel coordinate (x, y, 1)[r] and the
@@ -277,7 +277,7 @@ def _pack_params(proj: ProjectedSplats, opacities: Tensor) -> tuple[Tensor, Tens
         dim=-1,
     )  # [V, N, 3, 2]
     lin = torch.cat([proj.adj.transpose(-1, -2), proj.ray_normal[..., None], offsets], dim=-1)
-    prm = torch.cat([proj.depth_row, opacities[None, :, None].expand(v, n, 1)], dim=-1)
+    prm = torch.cat([proj.depth_row, opacities[..., None]], dim=-1)
     return lin.reshape(v * n, 3, _LIN_OUT), prm.reshape(v * n, _PRM_DIM)
 
 

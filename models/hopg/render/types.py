@@ -42,7 +42,8 @@ class RenderInputs:
         means: Splat centres in world frame. [N, 3]
         quats: Unit quaternions (wxyz), already normalised. [N, 4]
         scales: Tangent-axis standard deviations (metres). [N, 2]
-        opacities: Opacities in [0, 1]. [N]
+        opacities: Per-view opacities in [0, 1] (a [N] input is expanded, not copied; per view
+            with the low-pass compensation of ``geometry.lowpass_compensation``). [V, N]
         colors: Per-view features. [V, N, C] (a [N, C] input is expanded, not copied)
         labels: Integer labels in [0, num_labels). [N]
         world_to_cam: World-to-camera rigid transforms (R|t). [V, 4, 4]
@@ -152,11 +153,14 @@ def prepare_inputs(
     n = means.shape[0]
     _expect(quats, (n, 4), "quats")
     _expect(scales, (n, 2), "scales")
-    _expect(opacities, (n,), "opacities")
     if world_to_cam.ndim != 3 or world_to_cam.shape[1:] != (4, 4):
         raise ValueError(f"world_to_cam must be [V, 4, 4], got {tuple(world_to_cam.shape)}")
     v = world_to_cam.shape[0]
     _expect(K, (v, 3, 3), "K")
+    if opacities.ndim == 1 and opacities.shape[0] == n:
+        opacities = opacities.unsqueeze(0).expand(v, n)
+    elif tuple(opacities.shape) != (v, n):
+        raise ValueError(f"opacities must be [N] or [V, N], got {tuple(opacities.shape)}")
     if colors.ndim == 2 and colors.shape[0] == n:
         colors = colors.unsqueeze(0).expand(v, n, colors.shape[1])
     elif not (colors.ndim == 3 and colors.shape[:2] == (v, n)):
