@@ -9,9 +9,11 @@ across frames (|mean| / mean |g|: 1 = every frame pushed the same way), and the 
 descent direction with the cameras' mean viewing direction (+1: the loss falls as the object
 moves away from the cameras). It also reports how much larger the rendered alpha is than the
 ground-truth mask (alpha mass / mask area), and can render the loss images supersampled
-(``--supersample 2``: render at twice the size, average 2x2 blocks, as a camera integrates).
+(``--supersample 2``: render at twice the size, average 2x2 blocks, as a camera integrates),
+with or without the renderer's low-pass compensation (``--no-antialias``; RESULTS.md 2026-12-19
+22:40 has the variants).
 
-Usage: python benchmarks/hopg_pose_push.py [--size 96] [--warmup 20] [--supersample 1] [--hands 0] [--points 3000] [--quick]
+Usage: python benchmarks/hopg_pose_push.py [--size 96] [--warmup 20] [--supersample 1] [--hands 0] [--points 3000] [--no-antialias] [--quick]
 Without ``--quick`` the table is appended to benchmarks/RESULTS.md.
 """
 
@@ -46,11 +48,13 @@ def supersampled_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
     return K
 
 
-def pose_pulls(size: int, frames: int, warmup: int, supersample: int, hands: int, points: int, root: Path) -> tuple[list[list[str]], str]:
+def pose_pulls(size: int, frames: int, warmup: int, supersample: int, hands: int, points: int, antialias: bool,
+               root: Path) -> tuple[list[list[str]], str]:
     capture = write_synthetic_capture(CaptureStore(root), SynthConfig(views=21, frames=frames, size=size, hands=hands,
                                                                       seed=5), "push")
     profile = PROFILES["cpu"]
-    profile = replace(profile, pose_warmup_steps=max(warmup, profile.pose_warmup_steps))  # poses held throughout
+    profile = replace(profile, pose_warmup_steps=max(warmup, profile.pose_warmup_steps),  # poses held throughout
+                      antialias=antialias)
     held_out = evenly_spaced_views(capture.n_views, profile.held_out_views)
     train = [v for v in range(capture.n_views) if v not in held_out]
     inputs = inputs_from_gt_noise(capture, GtNoise(0.0, 0.0, 0.0, 0.0, 0.0, points=points), profile.max_size, train)
@@ -72,7 +76,8 @@ def pose_pulls(size: int, frames: int, warmup: int, supersample: int, hands: int
         d = pose[:3, 3] - centres
         view_dirs.append((d / np.linalg.norm(d, axis=1, keepdims=True)).mean(0))
         out = render_frame(fit.obj, fit.background, f, fit.w2c[views], K, supersample * fit.width,
-                           supersample * fit.height, "tile", hands=fit.hands, hand_sides=fit.sides_in(f) if hands else ())
+                           supersample * fit.height, "tile", hands=fit.hands, hand_sides=fit.sides_in(f) if hands else (),
+                           antialias=antialias)
         pred = out.image
         if supersample > 1:
             pred = F.avg_pool2d(pred.permute(0, 3, 1, 2), supersample).permute(0, 2, 3, 1)
@@ -100,7 +105,8 @@ def pose_pulls(size: int, frames: int, warmup: int, supersample: int, hands: int
         cos = float(-mean @ view_dir / max(np.linalg.norm(mean), 1e-30))
         rows.append([name, " ".join(f"{x:+.3f}" for x in mean), f"{consistency:.2f}", f"{cos:+.2f}"])
     note = (f"Seed-5 capture without hands{'' if not hands else ' (with two hands)'}: 21 views x {frames} frames at "
-            f"{size} px, {points} object points; cpu profile, {warmup} steps from exact inputs with the poses held, then gradients at the "
+            f"{size} px, {points} object points; cpu profile (antialias {'on' if antialias else 'off'}), {warmup} steps "
+            f"from exact inputs with the poses held, then gradients at the "
             f"GT poses over all {len(train)} training views, loss images rendered at {supersample}x and "
             f"area-averaged. Cameras' mean viewing direction (world): {' '.join(f'{x:+.2f}' for x in view_dir)}. "
             f"Rendered object alpha mass / GT mask area: {mass / max(area, 1):.3f}. {time.perf_counter() - t0:.0f} s.")
@@ -115,6 +121,7 @@ def main() -> None:
     ap.add_argument("--supersample", type=int, default=1)
     ap.add_argument("--hands", type=int, default=0)
     ap.add_argument("--points", type=int, default=GtNoise().points, help="object splats (surface samples)")
+    ap.add_argument("--no-antialias", action="store_true", help="render without the low-pass compensation")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
     args = ap.parse_args()
@@ -122,7 +129,8 @@ def main() -> None:
     if args.quick:
         args.size, args.frames, args.warmup = 32, 5, 2
     with tempfile.TemporaryDirectory() as tmp:
-        rows, note = pose_pulls(args.size, args.frames, args.warmup, args.supersample, args.hands, args.points, Path(tmp))
+        rows, note = pose_pulls(args.size, args.frames, args.warmup, args.supersample, args.hands, args.points,
+                                not args.no_antialias, Path(tmp))
     header = ["term", "mean world translation gradient over frames (loss / m)", "consistency over frames",
               "cos(descent, mean viewing direction)"]
     table = markdown_table(header, rows)
