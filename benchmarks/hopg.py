@@ -46,6 +46,10 @@ from models.hopg.scene import camera_centres, render_frame
 from results import append_results, markdown_table
 from tasks.hopg_problem import HELD_OUT, Problem, build_problem
 
+DEFAULT_APPEARANCES = "decomposed,baseline"
+"""The fit part's appearance models; the docs picture shows both, so only that run redraws it."""
+
+
 def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: bool = False) -> tuple[float, float]:
     """(one-off backdrop build s, seconds of one step): 5 frames x all training views, forward +
     backward + Adam. learn_scales=True renders the background with the object every time (before)."""
@@ -199,7 +203,7 @@ def main() -> None:
     ap.add_argument("--from-gt", action="store_true", help="start the fit at the GT poses (the model's ceiling)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override a FitConfig setting of the fit part (repeatable)")
-    ap.add_argument("--appearances", default="decomposed,baseline", help="appearance models of the fit part")
+    ap.add_argument("--appearances", default=DEFAULT_APPEARANCES, help="appearance models of the fit part")
     ap.add_argument("--step-reps", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
     args = ap.parse_args()
@@ -239,7 +243,8 @@ def main() -> None:
                              f"{fig['albedo']['aligned']:.2f} ({fig['albedo']['raw']:.2f} raw)", fig["regions"]])
                 lpips_note = fig["lpips"]
             rows.append(["target (issue 6)", "", "<= 0.5", "<= 1", ">= 30", "decomposed > baseline", ""])
-            if not args.quick and not (args.from_gt or overrides or args.seed != 17):
+            default_fit = args.appearances == DEFAULT_APPEARANCES and args.seed == 17 and not (args.from_gt or overrides)
+            if not args.quick and default_fit:
                 # the benchmark's own fit only; held-out view 5, frame 2: decomposed (top) and baseline (bottom)
                 print(save_panels(panels, Path(__file__).resolve().parents[1] / "docs" / "hopg_rigid_fit.png"))
         if rows:
