@@ -126,8 +126,8 @@ def albedo_psnr(obj: ObjectField, albedo: Tensor, masks: Tensor, world_to_cam: T
         masks: Object pixels. [F, V, H, W] bool
     """
     H, W = albedo.shape[2:4]
-    preds = torch.stack([render_reflectance(obj, f, world_to_cam[views], K[views], W, H, backend, antialias=antialias).color
-                         for f in range(albedo.shape[0])])
+    preds = torch.stack([render_reflectance(obj, f, world_to_cam[views], K[views], W, H, backend,
+                                            antialias=antialias).color for f in range(albedo.shape[0])])
     target = albedo[:, views]
     mask = masks[:, views]
     return {"raw": psnr(preds.clamp(0, 1), target, mask),

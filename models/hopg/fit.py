@@ -132,7 +132,7 @@ class FitConfig:
     it, sub-pixel surfels dilate the silhouettes and the poses drift away from the cameras (which
     makes the object smaller on screen). With it, the benchmark rigid fit reaches 0.32 deg /
     0.74 mm against 0.345 / 1.01, and the cpu-profile job's object reaches 1.43 deg / 1.43 mm
-    against 1.51 / 2.35 (RESULTS.md, 2026-12-19 22:40 and 22:55)."""
+    against 1.51 / 2.35 (RESULTS.md, 2026-12-19 22:52 and 23:13)."""
     seed: int = 0
     """Seed of the batch and view sampling and of the fields' initial weights."""
 

@@ -228,7 +228,7 @@ def lowpass_compensation(inp: RenderInputs) -> Tensor:
     surfel smaller than a pixel, or one seen edge-on at a silhouette, covers more of the image
     than its surface does: at 96-128 px the rendered object alpha was ~1.3x the true silhouette
     area, and the fit paid for that margin by moving the object away from the cameras
-    (RESULTS.md, 2026-12-19 22:20). In the spirit of Mip-Splatting's compensation of its 2D
+    (RESULTS.md, 2026-12-19 22:40). In the spirit of Mip-Splatting's compensation of its 2D
     filter, the opacity is scaled by ``min(1, sqrt(det S) / s)``: S the surfel's screen
     covariance (affine projection at its centre, px^2) and s = ``LOWPASS_VAR``. A surfel whose
     footprint falls back to the low-pass disk then keeps the alpha mass of its own footprint

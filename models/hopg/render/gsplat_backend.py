@@ -131,8 +131,9 @@ def render_gsplat(inp: RenderInputs, tile_size: int = 16) -> RenderOutput:
 
 def _one_view(inp: RenderInputs, i: int) -> RenderInputs:
     """The inputs of view ``i`` alone."""
-    return replace(inp, opacities=inp.opacities[i:i + 1], colors=inp.colors[i:i + 1], world_to_cam=inp.world_to_cam[i:i + 1],
-                   K=inp.K[i:i + 1], background=inp.background[i:i + 1])
+    one = slice(i, i + 1)
+    return replace(inp, opacities=inp.opacities[one], colors=inp.colors[one], world_to_cam=inp.world_to_cam[one],
+                   K=inp.K[one], background=inp.background[one])
 
 
 def _pixel_rays(inp: RenderInputs) -> Tensor:
