@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from models.hopg.fields import BackgroundField, ObjectField
@@ -24,7 +25,9 @@ def scene(learn_scales: bool):
     dirs = fibonacci_sphere(200, torch.float32)
     obj = ObjectField(0.05 * dirs, dirs, torch.rand(200, 3) * 0.8 + 0.1, torch.eye(4, dtype=torch.float64)[None],
                       appearance="baseline")
-    bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=400, learn_scales=learn_scales)
+    # The joint render composites, so the backdrop it must equal is the composited one.
+    bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=400, learn_scales=learn_scales,
+                         blend="composited")
     with torch.no_grad():
         bg.colour_logit.copy_(torch.randn_like(bg.colour_logit))
     return obj, bg, K, w2c
@@ -78,7 +81,8 @@ def _sky(world_to_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
 
 def test_background_smoothness_fills_in_the_sphere_no_training_view_sees() -> None:
     # Six level cameras; training pixels are the lower halves only, so no pixel shows the upper
-    # sphere, and the upper halves (the held-out pixels) need the prior.
+    # sphere, and the upper halves (the held-out pixels) need the prior. Composited, narrow
+    # splats: the normalised blend's wide kernels reach into the unseen half by themselves.
     K, w2c = ring_cameras(6, SIZE, radius=0.6)
     target = _sky(w2c, K)
     seen = torch.zeros(SIZE, SIZE, dtype=torch.bool)
@@ -87,7 +91,7 @@ def test_background_smoothness_fills_in_the_sphere_no_training_view_sees() -> No
     unseen[: SIZE // 2 - 2] = True
     errors = {}
     for weight in (0.0, 0.1):
-        bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=600)
+        bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=600, blend="composited")
         opt = torch.optim.Adam(bg.parameters(), lr=0.05)
         for _ in range(150):
             opt.zero_grad()
@@ -112,3 +116,68 @@ def test_background_smoothness_is_zero_for_one_colour_and_ties_neighbours_only()
     with torch.no_grad():
         bg.colour_logit[0] += 2.0
     assert float(bg.smoothness()) > 0.0
+
+
+def test_normalised_blend_weights_are_a_partition_of_the_opacity() -> None:
+    K, w2c = ring_cameras(3, SIZE, radius=0.6)
+    bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=400)
+    assert bg.blend == "normalised"
+    for v in range(3):
+        pixel, splat, weight, constant, step = bg._view_backdrop(w2c[v], K[v], SIZE, SIZE, 4)
+        assert step == 1  # 32 px: splats ~10 px wide, every pixel evaluated
+        total = torch.zeros(SIZE * SIZE).index_add(0, pixel, weight).reshape(SIZE, SIZE)
+        opacity = constant[0, ..., 3:7].sum(-1)  # the label alphas sum to the backdrop's opacity
+        torch.testing.assert_close(total, opacity, atol=1e-5, rtol=1e-5)
+        assert float(opacity.min()) > 0.99
+        assert float(torch.bincount(pixel, minlength=SIZE * SIZE).float().mean()) > 4  # several splats per pixel
+
+
+def test_normalised_blend_generalises_to_held_out_views_better_than_compositing() -> None:
+    """Splats at one depth have no meaningful order: composited, a held-out camera sees the splats
+    the training cameras had behind others; the normalised blend shows every view the same mean."""
+    K, w2c = ring_cameras(8, SIZE, radius=0.6)
+    target = _sky(w2c, K)
+    train, held = [0, 1, 2, 4, 5, 6], [3, 7]
+    errors = {}
+    for blend in ("composited", "normalised"):
+        bg = BackgroundField(camera_centres(w2c).mean(0), radius=5.0, count=600, blend=blend)
+        opt = torch.optim.Adam(bg.parameters(), lr=0.05)
+        for _ in range(150):
+            opt.zero_grad()
+            colour = bg.backdrop(w2c[train], K[train], SIZE, SIZE)[..., :3]
+            ((colour - target[train]).abs().mean() + 0.1 * bg.smoothness()).backward()
+            opt.step()
+        with torch.no_grad():
+            errors[blend] = float(((bg.backdrop(w2c[held], K[held], SIZE, SIZE)[..., :3] - target[held]) ** 2).mean())
+    assert errors["normalised"] < 0.5 * errors["composited"], errors
+
+
+def test_a_normalised_background_refuses_learnt_sizes_and_the_gsplat_path() -> None:
+    with pytest.raises(ValueError, match="fixed splat sizes"):
+        BackgroundField(torch.zeros(3), count=10, learn_scales=True, blend="normalised")
+    with pytest.raises(ValueError, match="'normalised' or 'composited'"):
+        BackgroundField(torch.zeros(3), count=10, blend="sorted")
+    assert BackgroundField(torch.zeros(3), count=10, learn_scales=True).blend == "composited"
+
+
+def test_normalised_blend_on_a_coarse_grid_matches_every_pixel() -> None:
+    """The grid the wide kernels are evaluated on changes the image by far less than 8-bit steps."""
+    K, w2c = ring_cameras(2, 128, radius=0.6)
+    grads, images = [], []
+    for grid_step in (None, 1):
+        torch.manual_seed(0)
+        bg = BackgroundField(camera_centres(w2c).mean(0), radius=10.0, count=1000, grid_step=grid_step)
+        with torch.no_grad():
+            bg.colour_logit.copy_(torch.randn_like(bg.colour_logit))
+        raw = bg.backdrop(w2c, K, 128, 128)
+        (raw[..., :3] * torch.linspace(0, 1, 128)[:, None, None]).sum().backward()
+        images.append(raw.detach())
+        grads.append(bg.colour_logit.grad)
+    assert bg.grid_step_for(K[0]) == 1 and BackgroundField(torch.zeros(3), 10.0, 1000).grid_step_for(K[0]) == 4
+    assert images[0].shape == images[1].shape == (2, 128, 128, images[1].shape[-1])
+    diff = (images[0][..., :3] - images[1][..., :3]).abs()
+    assert float(diff.max()) < 4e-3 and float(diff.mean()) < 5e-4  # random colours, linear; 8 bits: 1/255
+    # Label alphas and opacity (channels 6-9, 11). The geometry channels (normals, depths) stay
+    # composited per splat, a patchwork that only the normal term sees, under the foreground.
+    assert float((images[0][..., [6, 7, 8, 9, 11]] - images[1][..., [6, 7, 8, 9, 11]]).abs().max()) < 1e-3
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-2 * float(grads[1].abs().max()), rtol=0)

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from models.hopg.fit import STATE_VERSION as FIT_STATE_VERSION
 from models.hopg.ply import load_gaussian_columns
 from storage.asset_store import AssetStore
 from storage.capture_store import CaptureStore
@@ -117,7 +118,7 @@ def test_checkpoint_of_an_older_layout_is_refused_with_its_version(stores, cache
     state = torch.load(ckpt, weights_only=True)
     del state["version"]  # what a checkpoint written before the epoch batch sampler looks like
     torch.save(state, ckpt)
-    with pytest.raises(ValueError, match=r"checkpoint layout version 1, this code writes 2"):
+    with pytest.raises(ValueError, match=rf"checkpoint layout version 1, this code writes {FIT_STATE_VERSION}"):
         _run(stores, cache, seed=11, collisions=False)
     run = stores[1].open_run("cap", first["run_id"])
     assert run.stage_states[HOPG_STAGE] == "failed"

@@ -180,22 +180,51 @@ class BackgroundField(nn.Module):
     one of its splats lies behind everything inside the sphere, so for a camera its image is a
     fixed sparse weighted sum of the splat colours, composited under the foreground's
     transmittance. :meth:`backdrop` builds those weights once per camera (with the tile backend's
-    own alphas and order) and reuses them, which removes the background from every later render:
-    it was ~94 % of a HOPG step (benchmarks/hopg.py).
+    own alphas) and reuses them, which removes the background from every later render: it was
+    ~94 % of a HOPG step (benchmarks/hopg.py).
+
+    ``blend``: how the sphere's splats mix at a pixel.
+
+    * ``"normalised"`` (the backdrop's default): each pixel takes the Gaussian-weighted mean of
+      the splats over it (``tile.static_backdrop(order_independent=True)``). The splats lie at
+      one depth, so their front-to-back order changes from camera to camera without meaning
+      anything; composited, each pixel shows mostly its front splat, training views fit that
+      patchwork, and a held-out view, ordering the splats differently, sees splats that were
+      hidden. On the benchmark job's capture (fit alone, 300 steps, 1000 splats) held-out
+      background PSNR rose from 31.6 dB (composited, overlap 0.8) to 39.1 dB (normalised,
+      overlap 2.0) (RESULTS.md, 2026-12-20 01:40).
+    * ``"composited"``: front-to-back alpha compositing like every other splat; needed when the
+      splats are rendered with the rest (``learn_scales`` or the gsplat backend).
 
     Args:
         centre: Sphere centre, world frame. [3]
         radius: Sphere radius, metres (large against the capture volume).
         count: Number of splats (Fibonacci spiral).
         colour: Initial linear colour.
-        overlap: Splat standard deviation as a fraction of the splat spacing.
+        overlap: Splat standard deviation as a fraction of the splat spacing (default: 2.0
+            normalised, wide kernels that interpolate smoothly; 0.8 composited, which fills the
+            sphere without each pixel averaging many opaque splats).
         learn_scales: Optimise the splat sizes too (then every render includes the splats).
         neighbours: Nearest splats on the sphere that :meth:`smoothness` ties each splat to.
+        blend: "normalised" or "composited" (default: normalised unless ``learn_scales``).
+        grid_step: Pixel step of the grid the normalised blend is evaluated on, then bilinearly
+            upsampled (None: :meth:`grid_step_for`; 1: every pixel). Its kernels are tens of
+            pixels wide, so a 4-px grid changes the image by < 3e-3 and costs 1/16 of the pairs:
+            ~100 splats reach each pixel at overlap 2.0.
     """
 
     def __init__(self, centre: Tensor, radius: float = 10.0, count: int = 2000, colour: float = 0.3,
-                 overlap: float = 0.8, learn_scales: bool = False, neighbours: int = 6) -> None:
+                 overlap: float | None = None, learn_scales: bool = False, neighbours: int = 6,
+                 blend: str | None = None, grid_step: int | None = None) -> None:
         super().__init__()
+        blend = blend or ("composited" if learn_scales else "normalised")
+        if blend not in ("normalised", "composited"):
+            raise ValueError(f"background blend must be 'normalised' or 'composited', got {blend!r}")
+        if blend == "normalised" and learn_scales:
+            raise ValueError("a normalised background blend needs fixed splat sizes (learn_scales=False): "
+                             "it exists only as a precomputed backdrop")
+        self.blend, self.radius, self.grid_step = blend, radius, grid_step
+        overlap = overlap if overlap is not None else (2.0 if blend == "normalised" else 0.8)
         dt, dev = centre.dtype, centre.device
         dirs = fibonacci_sphere(count, dtype=dt, device=dev)
         self.register_buffer("means", centre + radius * dirs)
@@ -247,17 +276,35 @@ class BackgroundField(nn.Module):
                       self.colours()[None].expand(n_views, n, 3),
                       torch.full((n,), BACKGROUND_LABEL, dtype=torch.int64, device=self.means.device))
 
+    def grid_step_for(self, K: Tensor) -> int:
+        """The normalised blend's grid step for a camera: a power of two, about an eighth of the
+        splats' width in pixels (at most 8); 1 for the composited blend, which is exact per pixel."""
+        if self.grid_step is not None:
+            return self.grid_step
+        if self.blend != "normalised":
+            return 1
+        sigma_px = float(torch.exp(self.log_scales.detach()).min()) / self.radius * float(K[:2, :2].diagonal().min())
+        return 1 << int(min(3, max(0, math.floor(math.log2(max(sigma_px / 8.0, 1.0))))))
+
     def _view_backdrop(self, world_to_cam: Tensor, K: Tensor, width: int, height: int, num_labels: int):
+        """Cached ``static_backdrop`` of one camera on its grid: (pixel, splat, weight, constant, step)."""
         from .render.tile import static_backdrop
         from .render.types import prepare_inputs
 
         key = (width, height, num_labels, tuple(world_to_cam.detach().cpu().double().flatten().tolist()),
                tuple(K.detach().cpu().double().flatten().tolist()))
         if key not in self._backdrops:
+            step = self.grid_step_for(K)
+            K_grid = K.detach().clone()
+            margin = int(step > 1)  # one grid pixel beyond each image edge, so no fine pixel extrapolates
+            if step > 1:  # grid pixel (X, Y) is the centre of the step x step block it stands for
+                K_grid[:2] /= step
+                K_grid[:2, 2] += margin - (step - 1) / (2 * step)
             s = self.splats(1)
             inp = prepare_inputs(s.means, s.quats, s.scales, s.opacities, s.colors[0].detach(), s.labels,
-                                 world_to_cam[None].detach(), K[None].detach(), width, height, num_labels=num_labels)
-            self._backdrops[key] = static_backdrop(inp)
+                                 world_to_cam[None].detach(), K_grid[None], -(-width // step) + 2 * margin,
+                                 -(-height // step) + 2 * margin, num_labels=num_labels)
+            self._backdrops[key] = (*static_backdrop(inp, order_independent=self.blend == "normalised"), step)
         return self._backdrops[key]
 
     def backdrop(self, world_to_cam: Tensor, K: Tensor, width: int, height: int, num_labels: int = 4) -> Tensor:
@@ -268,7 +315,13 @@ class BackgroundField(nn.Module):
         colours = self.colours()
         maps = []
         for v in range(len(world_to_cam)):
-            pixel, splat, weight, constant = self._view_backdrop(world_to_cam[v], K[v], width, height, num_labels)
-            colour = colours.new_zeros(width * height, 3).index_add(0, pixel, weight[:, None] * colours[splat])
-            maps.append(torch.cat([colour.reshape(height, width, 3), constant[0]], dim=-1))
+            pixel, splat, weight, constant, step = self._view_backdrop(world_to_cam[v], K[v], width, height, num_labels)
+            h, w = constant.shape[1:3]
+            colour = colours.new_zeros(h * w, 3).index_add(0, pixel, weight[:, None] * colours[splat])
+            raw = torch.cat([colour.reshape(h, w, 3), constant[0]], dim=-1)
+            if step > 1:  # align_corners=False puts grid pixel X at the fine block centre step X + (step - 1) / 2
+                raw = torch.nn.functional.interpolate(raw.permute(2, 0, 1)[None], scale_factor=step, mode="bilinear",
+                                                      align_corners=False)[0].permute(1, 2, 0)
+                raw = raw[step:step + height, step:step + width]  # drop the margin
+            maps.append(raw)
         return torch.stack(maps)

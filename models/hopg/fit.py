@@ -37,12 +37,13 @@ from .hands import HandField, hand_learning_rates
 from .losses import (LossWeights, dssim_loss, l1_loss, lpips_status, normal_depth_consistency, pose_smoothness,
                      pyramid_l1)
 from .optim import TemporalBatches, build_optimizer, sample_views
-from .render import Backend
+from .render import Backend, resolve_backend
 from .scene import camera_centres, render_frame
 
 
-STATE_VERSION = 2
-"""Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position)."""
+STATE_VERSION = 3
+"""Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position; 3: the
+background's normalised blend, whose splat sizes and meaning of colours differ)."""
 
 
 #: The pose parameter kinds (object and hand pose deltas): held in the warm-up, ramped after it.
@@ -216,8 +217,11 @@ class SceneFit:
         self.reference = None if object_mesh is None or hands is None else ReferenceSurface(*object_mesh, label="object")
         self.background = None
         if cfg.background_splats > 0:
+            # The normalised blend exists only as a backdrop, which the gsplat backend does not take.
+            backdrop = not cfg.background_learn_scales and resolve_backend(cfg.backend, self.device) != "gsplat"
             self.background = BackgroundField(camera_centres(self.w2c).mean(0), cfg.background_radius,
-                                              cfg.background_splats, learn_scales=cfg.background_learn_scales)
+                                              cfg.background_splats, learn_scales=cfg.background_learn_scales,
+                                              blend="normalised" if backdrop else "composited")
         self.lpips_loss, self.lpips_report = lpips_status(cfg.lpips_weights)
         self.opt = self._make_optimizer()
         self.base_lrs = {g["name"]: g["lr"] for g in self.opt.param_groups}

@@ -58,6 +58,9 @@ def render_frame(obj: ObjectField, background: BackgroundField | None, frame: in
     if background is not None:
         if background.static and resolve_backend(backend, device) != "gsplat":
             backdrop = background.backdrop(world_to_cam, K, width, height)
+        elif background.blend == "normalised":
+            raise ValueError("a background with the normalised blend is a precomputed backdrop, which the "
+                             "gsplat backend does not take: build it with blend='composited'")
         else:
             parts.append(background.splats(len(world_to_cam)))
     s = Splats.cat(parts)

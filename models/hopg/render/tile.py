@@ -120,7 +120,7 @@ def render_tile(
 
 
 @torch.no_grad()
-def static_backdrop(inp: RenderInputs, tile_size: int = 4, max_pairs: int = 1 << 20
+def static_backdrop(inp: RenderInputs, tile_size: int = 4, max_pairs: int = 1 << 20, order_independent: bool = False
                     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Splats with fixed geometry as a precomputed backdrop: colour weights and constant raw sums.
 
@@ -129,6 +129,10 @@ def static_backdrop(inp: RenderInputs, tile_size: int = 4, max_pairs: int = 1 <<
     colours c), and the raw sums of everything that does not depend on colour (normals, label,
     plane distance, opacity, depth, |n.r|, median depth, distortion). Passed to :func:`render`
     as ``backdrop`` (colour channels prepended), the splats need not be rendered again.
+
+    ``order_independent``: colour weights ``alpha_i / sum_j alpha_j`` times the pixel's opacity
+    instead of ``alpha_i T_i``: a normalised Gaussian blend, for splats at one depth (a background
+    sphere), whose front-to-back order changes from view to view without meaning anything.
 
     Returns:
         pixel: Flat ``view * H * W + y * W + x`` ids of the weights. [M] int64
@@ -155,7 +159,11 @@ def static_backdrop(inp: RenderInputs, tile_size: int = 4, max_pairs: int = 1 <<
                                       mask[:, None, :])
         grid[tiles] = composite(alpha, z, ndotr, feats[flat_ids].reshape(b, k, -1), inp.near, inp.far)
         log_t = torch.log1p(-alpha)
-        w = alpha * torch.exp(log_t.cumsum(-1) - log_t)  # [b, P, k], as composite weighs
+        if order_independent:
+            opacity = -torch.expm1(log_t.sum(-1, keepdim=True))
+            w = alpha * opacity / alpha.sum(-1, keepdim=True).clamp_min(1e-30)
+        else:
+            w = alpha * torch.exp(log_t.cumsum(-1) - log_t)  # [b, P, k], as composite weighs
         x, y = pix[..., 0].long(), pix[..., 1].long()
         inside = (x < inp.width) & (y < inp.height)  # tiles overhang the image's right/bottom edge
         flat = (tiles // n_tiles)[:, None] * (inp.height * inp.width) + y * inp.width + x  # [b, P]
