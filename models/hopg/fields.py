@@ -191,8 +191,8 @@ class BackgroundField(nn.Module):
       anything; composited, each pixel shows mostly its front splat, training views fit that
       patchwork, and a held-out view, ordering the splats differently, sees splats that were
       hidden. On the benchmark job's capture (fit alone, 300 steps, 1000 splats) held-out
-      background PSNR rose from 31.6 dB (composited, overlap 0.8) to 39.1 dB (normalised,
-      overlap 2.0) (RESULTS.md, 2026-12-20 01:40).
+      background PSNR rose from 31.9 dB (composited, overlap 0.8) to 41.8 dB (normalised,
+      overlap 2.0, on its grid) (RESULTS.md, 2026-12-20 01:56).
     * ``"composited"``: front-to-back alpha compositing like every other splat; needed when the
       splats are rendered with the rest (``learn_scales`` or the gsplat backend).
 
