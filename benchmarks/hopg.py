@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import shutil
 import tempfile
 import time
 from dataclasses import fields, replace
@@ -172,6 +173,8 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
         t0 = time.perf_counter()
         m = run_hopg("job", assets, captures, profile=profile, **{"from_gt_noise": GtNoise(), **kw})
         wall = time.perf_counter() - t0
+        if not kw and not quick and m.get("preview_png"):  # the main case's before/after picture
+            shutil.copyfile(m["preview_png"], Path(__file__).resolve().parents[1] / "docs" / "hopg_job.png")
         rows.append([label, f"{wall:.0f} s", f"{m['seconds_per_step']:.2f} s ({m['seconds_per_step'] / 0.6:.1f}x the paper's 0.6 s)",
                      f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}",
                      f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m.get('max_penetration_mm', float('nan')):.2f}",

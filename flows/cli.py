@@ -567,7 +567,7 @@ def demo(
     size: Annotated[int, typer.Option(help="Image width and height in pixels.")] = 96,
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
     hands: Annotated[int, typer.Option(help="Hands holding the object: 0, 1 or 2.")] = 2,
-    hopg_steps: Annotated[int, typer.Option(help="HOPG steps (the cpu profile has 150; fewer keep the demo short).")] = 60,
+    hopg_steps: Annotated[int, typer.Option(help="HOPG steps (the cpu profile has 300; fewer keep the demo short).")] = 60,
     predictions: Annotated[str, typer.Option(help="What the pipeline tracks from: gt-noise (default: GT + noise as "
                                              "HOST's outputs) | host (the HOST model's own outputs).")] = "gt-noise",
 ) -> None:

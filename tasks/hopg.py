@@ -116,7 +116,11 @@ PROFILES = {
     # 2026-12-18 16:45).
     # The normal-depth term on every second step (at twice its weight): 3.42 s per step against
     # 3.93, with the same figures within 0.1 mm (RESULTS.md, 2026-12-18 19:55).
-    "cpu": HopgProfile("cpu", steps=150, views_per_frame=3, coarse_to_fine_steps=100, normal_every=2,
+    # 300 steps (levels for 200) with the normalised background: held-out 31.31 dB, object
+    # 1.02 deg / 1.47 mm, MPVPE 4.36 mm, against 29.87, 1.43 / 1.44, 5.07 with 150 (100); 29.28,
+    # 1.01 / 1.48, 4.41 with 300 and the composited background (ad-hoc runs, RESULTS.md
+    # 2026-12-20 02:10).
+    "cpu": HopgProfile("cpu", steps=300, views_per_frame=3, coarse_to_fine_steps=200, normal_every=2,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
                                        "hand_pose": 6e-3, "hand_transl": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
