@@ -90,11 +90,15 @@ class HopgProfile:
     backend: str = "auto"
     antialias: bool = True
     """Low-pass compensation of sub-pixel surfels (``FitConfig.antialias``)."""
+    transfer_degree: int | None = None
+    """SH degree of the decomposed appearance's transfer and light, object and hands (None: the
+    model's default, 2); the baseline colour model keeps its own degree."""
     learning_rates: dict[str, float] = field(default_factory=dict)
     """Overrides of the default Adam rates (``optim.default_learning_rates``, ``hands.hand_learning_rates``)."""
 
     def fit_config(self, seed: int, weights: LossWeights | None = None, appearance: str = "decomposed") -> FitConfig:
         return FitConfig(steps=self.steps, views_per_frame=self.views_per_frame, appearance=appearance,
+                         sh_degree=self.transfer_degree if appearance == "decomposed" else None,
                          weights=weights or LossWeights(), lr_final_factor=self.lr_final_factor,
                          pose_warmup_steps=self.pose_warmup_steps, pose_ramp_steps=self.pose_ramp_steps,
                          coarse_to_fine_steps=self.coarse_to_fine_steps, normal_every=self.normal_every,
@@ -244,7 +248,7 @@ def build_fit(inputs: HopgInputs, prof: HopgProfile, seed: int, weights: LossWei
     if inputs.hands:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            hands = HandField(inputs.hands, appearance=appearance, per_face=prof.hand_per_face,
+            hands = HandField(inputs.hands, appearance=appearance, sh_degree=cfg.sh_degree, per_face=prof.hand_per_face,
                               face_stride=prof.hand_face_stride, with_vertices=prof.hand_vertex_anchors, arap=arap,
                               cache_dir=cache_dir, device=device)
     return SceneFit(inputs.images, inputs.K, inputs.world_to_cam, inputs.object_poses, inputs.points, inputs.normals,
@@ -351,8 +355,9 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
 @torch.no_grad()
 def hand_metrics(fit: SceneFit, reference: ReferenceSurface | None) -> dict[str, float]:
     """Max penetration into the object (mm, over frames and hands; needs the closed object mesh),
-    hand vertex jitter (mm) and the canonical hand volume kept (% of the rest volume of the hand's
-    shape; mean and min over present frames and hands; the surface-vs-tet ARAP ablation's measure)."""
+    hand vertex jitter (mm, over frames that show the hand) and the canonical hand volume kept (%
+    of the rest volume of the hand's shape; mean and min over present frames and hands; the
+    surface-vs-tet ARAP ablation's measure)."""
     out: dict[str, float] = {}
     posed = fit.hands.posed()
     verts = {s: o.vertices.double().cpu().numpy() for s, o in posed.items()}
@@ -364,7 +369,12 @@ def hand_metrics(fit: SceneFit, reference: ReferenceSurface | None) -> dict[str,
                 canonical = (v[f] - poses[f, :3, 3]) @ poses[f, :3, :3]
                 depth = max(depth, reference.query(canonical).max_depth)
         out["max_penetration_mm"] = 1000 * depth
-    jitter = [np.linalg.norm(np.diff(v, 2, axis=0), axis=-1).mean() for v in verts.values() if len(v) > 2]
+    jitter = []
+    for side, v in verts.items():  # second differences over triples of frames that all show the hand
+        shown = fit.hand_present[side]
+        valid = shown[2:] & shown[1:-1] & shown[:-2]
+        if valid.any():
+            jitter.append(np.linalg.norm(np.diff(v, 2, axis=0)[valid], axis=-1).mean())
     out["hand_jitter_mm"] = float(1000 * np.mean(jitter)) if jitter else 0.0
     kept = [k.double().cpu().numpy()[fit.hand_present[s]] for s, k in fit.hands.volume_kept(posed=posed).items()]
     kept = np.concatenate(kept)

@@ -217,6 +217,33 @@ def test_regularisers_vanish_at_init_and_temporal_term_at_constant_velocity(hand
     assert field.temporal_smoothness([0, 1, 2, 3]).item() == pytest.approx(expected, rel=1e-3)
 
 
+def test_temporal_term_leaves_out_frames_without_the_hand(hands, proxies):
+    """A hand that enters in frame 2: the absent frames' parameters (parked far away) must neither
+    add to the term nor pull on the present frames."""
+    field = two_hand_field(hands, proxies, frames=6)
+    velocity = torch.tensor([0.01, -0.02, 0.005])
+    with torch.no_grad():
+        for side in field.sides:
+            field.hands[side].hand_transl.copy_(torch.arange(6.0)[:, None] * velocity)
+        field.hands["right"].hand_transl[:2] += torch.tensor([0.3, 0.2, -0.1])  # parked off-stage
+    frames = list(range(6))
+    shown = np.array([False, False, True, True, True, True])
+    present = {"right": shown, "left": np.ones(6, bool)}
+    transl = field.hands["right"].hand_transl
+    unmasked = field.temporal_smoothness(frames)
+    unmasked.backward()
+    assert unmasked > 1e-3 and transl.grad[2].abs().max() > 1e-3  # the jump, if absent frames counted
+    transl.grad = None
+    term = field.temporal_smoothness(frames, present=present)
+    assert term < 1e-12  # constant velocity over the frames that show the hand
+    term.backward()
+    assert (transl.grad[:2] == 0).all() and transl.grad[2:].abs().max() < 1e-6  # float32 rounding only
+    with pytest.raises(ValueError, match="presence covers 5 frames"):
+        field.temporal_smoothness(frames, present={"right": shown[:5]})
+    # a side with no triple of present frames contributes zero
+    assert field.temporal_smoothness(frames, present={"right": np.zeros(6, bool), "left": np.ones(6, bool)}) < 1e-12
+
+
 def test_surface_arap_regulariser_is_finite_has_mlp_gradients_and_keeps_the_state_dict(hands, proxies):
     field = two_hand_field(hands, proxies, frames=3, arap="surface")
     assert field.state_dict().keys() == two_hand_field(hands, proxies, frames=3).state_dict().keys()

@@ -295,7 +295,8 @@ class SceneFit:
             reg = self.hands.regularisers(posed=posed)
             batch_loss = w.arap * reg["arap"] + w.laplacian * reg["laplacian"]
             if w.smooth > 0 and len(frames) >= 3:
-                batch_loss = batch_loss + w.smooth * self.hands.temporal_smoothness(posed=posed)
+                present = {s: self.hand_present[s][frames] for s in posed}
+                batch_loss = batch_loss + w.smooth * self.hands.temporal_smoothness(posed=posed, present=present)
             if w.collision > 0 and self.reference is not None:
                 batch_loss = batch_loss + w.collision * self._online_collision(frames, posed)
             sides = [s for s in posed if leaves[s].grad is not None]

@@ -369,10 +369,17 @@ class HandField(nn.Module):
                                   self.hands[side].volumetric.tets) for side in self.sides}
 
     def temporal_smoothness(self, frames: Sequence[int] | Tensor | None = None,
-                            posed: Mapping[str, VolumetricOutput] | None = None) -> Tensor:
+                            posed: Mapping[str, VolumetricOutput] | None = None,
+                            present: Mapping[str, Sequence[bool] | np.ndarray] | None = None) -> Tensor:
         """Mean squared second difference (m^2) of the 21 keypoints (16 joints + 5 fingertip vertices)
         over the batch's frames, which should be consecutive and ascending; mean over sides.
-        Zero under constant velocity and for fewer than three frames."""
+        Zero under constant velocity and for fewer than three frames.
+
+        ``present`` ({side: [B] bool}, the batch's frames; default: all present) limits each side's
+        term to the triples of frames that all show the hand. Why: an absent hand's parameters
+        are not observed, and where it enters or leaves the view the true motion is not smooth
+        either; over those triples the term pulled the cpu-profile job's first and last frames of
+        a hand from 7 mm to 17-19 mm off (RESULTS.md, 2026-12-20 04:10)."""
         if posed is None:
             posed = self.posed(frames)
         terms = []
@@ -384,7 +391,17 @@ class HandField(nn.Module):
                 terms.append(k.sum() * 0.0)
                 continue
             acc = k[2:] - 2 * k[1:-1] + k[:-2]
-            terms.append((acc * acc).sum(-1).mean())
+            per_triple = (acc * acc).sum(-1).mean(-1)  # [B - 2]
+            if present is not None and side in present:
+                shown = torch.as_tensor(np.asarray(present[side], bool), device=k.device)
+                if shown.shape[0] != k.shape[0]:
+                    raise ValueError(f"{side} hand: presence covers {shown.shape[0]} frames, the batch {k.shape[0]}")
+                valid = shown[2:] & shown[1:-1] & shown[:-2]
+                per_triple = per_triple[valid]
+                if per_triple.numel() == 0:
+                    terms.append(k.sum() * 0.0)
+                    continue
+            terms.append(per_triple.mean())
         return torch.stack(terms).mean()
 
     # ---- export ----------------------------------------------------------------------------
