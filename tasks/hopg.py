@@ -92,7 +92,9 @@ class HopgProfile:
     """Low-pass compensation of sub-pixel surfels (``FitConfig.antialias``)."""
     transfer_degree: int | None = None
     """SH degree of the decomposed appearance's transfer and light, object and hands (None: the
-    model's default, 2); the baseline colour model keeps its own degree."""
+    model's default, 2); the baseline colour model keeps its own degree. Degree 4 in the cpu
+    profile's job: 31.44 dB, object 1.03 deg / 1.45 mm, MPVPE 3.89 mm, against 31.38, 1.00 /
+    1.48, 3.95 with 2, at 1.33x the time per step (RESULTS.md, 2026-12-20 04:30)."""
     learning_rates: dict[str, float] = field(default_factory=dict)
     """Overrides of the default Adam rates (``optim.default_learning_rates``, ``hands.hand_learning_rates``)."""
 
