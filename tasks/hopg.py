@@ -33,7 +33,7 @@ from models.hand.collision import ReferenceSurface
 from models.hopg.evaluate import error_by_region
 from models.hopg.fields import OBJECT_LABEL
 from models.hopg.fit import STATE_VERSION as FIT_STATE_VERSION, FitConfig, SceneFit
-from models.hopg.hands import ARAP_KINDS, ArapKind, HandField
+from models.hopg.hands import ARAP_KINDS, ArapKind, HandField, shown_triples
 from models.hopg.losses import LossWeights, psnr, ssim
 from models.hopg.ply import save_object_field
 from models.hopg.scene import render_frame, render_reflectance
@@ -373,8 +373,7 @@ def hand_metrics(fit: SceneFit, reference: ReferenceSurface | None) -> dict[str,
         out["max_penetration_mm"] = 1000 * depth
     jitter = []
     for side, v in verts.items():  # second differences over triples of frames that all show the hand
-        shown = fit.hand_present[side]
-        valid = shown[2:] & shown[1:-1] & shown[:-2]
+        valid = shown_triples(fit.hand_present[side])
         if valid.any():
             jitter.append(np.linalg.norm(np.diff(v, 2, axis=0)[valid], axis=-1).mean())
     out["hand_jitter_mm"] = float(1000 * np.mean(jitter)) if jitter else 0.0

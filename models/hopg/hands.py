@@ -86,6 +86,13 @@ def hand_learning_rates() -> dict[str, float]:
     return {"hand_pose": 2e-3, "hand_transl": 3e-4, "deformation_mlp": 1e-5}
 
 
+def shown_triples(shown: np.ndarray | Tensor) -> np.ndarray | Tensor:
+    """Which triples of consecutive frames (f, f+1, f+2) all show the hand: [F] bool -> [F - 2]
+    bool (numpy or torch). Second differences are taken over these only: an absent hand's
+    parameters are not observed."""
+    return shown[2:] & shown[1:-1] & shown[:-2]
+
+
 class HandParameters(NamedTuple):
     """One hand's parameters over F frames: pose [F, 16, 3] axis-angle, transl [F, 3] metres, betas [10]."""
 
@@ -387,21 +394,14 @@ class HandField(nn.Module):
             out = posed[side]
             tips = out.vertices[:, self.hands[side].volumetric.hand.tip_ids]
             k = torch.cat([out.joints, tips], dim=1)  # [B, 21, 3]
-            if k.shape[0] < 3:
-                terms.append(k.sum() * 0.0)
-                continue
             acc = k[2:] - 2 * k[1:-1] + k[:-2]
-            per_triple = (acc * acc).sum(-1).mean(-1)  # [B - 2]
+            per_triple = (acc * acc).sum(-1).mean(-1)  # [max(B - 2, 0)]
             if present is not None and side in present:
                 shown = torch.as_tensor(np.asarray(present[side], bool), device=k.device)
                 if shown.shape[0] != k.shape[0]:
                     raise ValueError(f"{side} hand: presence covers {shown.shape[0]} frames, the batch {k.shape[0]}")
-                valid = shown[2:] & shown[1:-1] & shown[:-2]
-                per_triple = per_triple[valid]
-                if per_triple.numel() == 0:
-                    terms.append(k.sum() * 0.0)
-                    continue
-            terms.append(per_triple.mean())
+                per_triple = per_triple[shown_triples(shown)]
+            terms.append(per_triple.mean() if per_triple.numel() else k.sum() * 0.0)
         return torch.stack(terms).mean()
 
     # ---- export ----------------------------------------------------------------------------
@@ -419,4 +419,4 @@ class HandField(nn.Module):
 
 
 __all__ = ["HandField", "HandSide", "HandParameters", "hand_learning_rates", "HAND_LABELS", "SKIN_ALBEDO", "SIDES",
-           "ARAP_KINDS", "ArapKind"]
+           "ARAP_KINDS", "ArapKind", "shown_triples"]
