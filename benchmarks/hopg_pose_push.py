@@ -11,9 +11,11 @@ moves away from the cameras). It also reports how much larger the rendered alpha
 ground-truth mask (alpha mass / mask area), and can render the loss images supersampled
 (``--supersample 2``: render at twice the size, average 2x2 blocks, as a camera integrates),
 with or without the renderer's low-pass compensation (``--no-antialias``; RESULTS.md 2026-12-19
-22:40 has the variants).
+22:40 has the variants). It runs once per sampling of the synthetic capture
+(``--capture-samples 1,3``: one ray per pixel, the old aliased images, and the default 3 x 3
+rays averaged in linear light), side by side.
 
-Usage: python benchmarks/hopg_pose_push.py [--size 96] [--warmup 20] [--supersample 1] [--hands 0] [--points 3000] [--no-antialias] [--quick]
+Usage: python benchmarks/hopg_pose_push.py [--size 96] [--warmup 20] [--supersample 1] [--hands 0] [--points 3000] [--no-antialias] [--capture-samples 1,3] [--quick]
 Without ``--quick`` the table is appended to benchmarks/RESULTS.md.
 """
 
@@ -49,9 +51,9 @@ def supersampled_intrinsics(K: torch.Tensor, factor: int) -> torch.Tensor:
 
 
 def pose_pulls(size: int, frames: int, warmup: int, supersample: int, hands: int, points: int, antialias: bool,
-               root: Path) -> tuple[list[list[str]], str]:
+               capture_samples: int, root: Path) -> tuple[list[list[str]], str]:
     capture = write_synthetic_capture(CaptureStore(root), SynthConfig(views=21, frames=frames, size=size, hands=hands,
-                                                                      seed=5), "push")
+                                                                      seed=5, supersample=capture_samples), "push")
     profile = PROFILES["cpu"]
     profile = replace(profile, pose_warmup_steps=max(warmup, profile.pose_warmup_steps),  # poses held throughout
                       antialias=antialias)
@@ -103,13 +105,14 @@ def pose_pulls(size: int, frames: int, warmup: int, supersample: int, hands: int
         mean = g.mean(0)
         consistency = np.linalg.norm(mean) / max(np.linalg.norm(g, axis=1).mean(), 1e-30)
         cos = float(-mean @ view_dir / max(np.linalg.norm(mean), 1e-30))
-        rows.append([name, " ".join(f"{x:+.3f}" for x in mean), f"{consistency:.2f}", f"{cos:+.2f}"])
-    note = (f"Seed-5 capture without hands{'' if not hands else ' (with two hands)'}: 21 views x {frames} frames at "
+        rows.append([f"{capture_samples}x{capture_samples}", name, " ".join(f"{x:+.3f}" for x in mean), f"{consistency:.2f}", f"{cos:+.2f}"])
+    note = (f"{capture_samples}x{capture_samples} rays per pixel in the capture: rendered object alpha mass / GT mask "
+            f"area {mass / max(area, 1):.3f}, {time.perf_counter() - t0:.0f} s. "
+            f"Seed-5 capture without hands{'' if not hands else ' (with two hands)'}: 21 views x {frames} frames at "
             f"{size} px, {points} object points; cpu profile (antialias {'on' if antialias else 'off'}), {warmup} steps "
             f"from exact inputs with the poses held, then gradients at the "
             f"GT poses over all {len(train)} training views, loss images rendered at {supersample}x and "
-            f"area-averaged. Cameras' mean viewing direction (world): {' '.join(f'{x:+.2f}' for x in view_dir)}. "
-            f"Rendered object alpha mass / GT mask area: {mass / max(area, 1):.3f}. {time.perf_counter() - t0:.0f} s.")
+            f"area-averaged. Cameras' mean viewing direction (world): {' '.join(f'{x:+.2f}' for x in view_dir)}.")
     return rows, note
 
 
@@ -122,16 +125,22 @@ def main() -> None:
     ap.add_argument("--hands", type=int, default=0)
     ap.add_argument("--points", type=int, default=GtNoise().points, help="object splats (surface samples)")
     ap.add_argument("--no-antialias", action="store_true", help="render without the low-pass compensation")
+    ap.add_argument("--capture-samples", default="1,3",
+                    help="rays per pixel side of the synthetic capture, one run each (1: point-sampled pixels)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.quick:
         args.size, args.frames, args.warmup = 32, 5, 2
-    with tempfile.TemporaryDirectory() as tmp:
-        rows, note = pose_pulls(args.size, args.frames, args.warmup, args.supersample, args.hands, args.points,
-                                not args.no_antialias, Path(tmp))
-    header = ["term", "mean world translation gradient over frames (loss / m)", "consistency over frames",
+    rows, notes = [], []
+    for samples in (int(x) for x in args.capture_samples.split(",")):
+        with tempfile.TemporaryDirectory() as tmp:
+            r, n = pose_pulls(args.size, args.frames, args.warmup, args.supersample, args.hands, args.points,
+                              not args.no_antialias, samples, Path(tmp))
+        rows, notes = rows + r, notes + [n]
+    note = "\n\n".join(notes)
+    header = ["capture rays per pixel", "term", "mean world translation gradient over frames (loss / m)", "consistency over frames",
               "cos(descent, mean viewing direction)"]
     table = markdown_table(header, rows)
     print(table)

@@ -14,7 +14,8 @@ from tasks.ingest import ingest_capture
 from tasks.synth.capture import HAND_ORDER, SynthConfig, write_synthetic_capture
 from tasks.synth.grasp import UnionSDF
 from tasks.synth.motion import object_trajectory, rotation_speed_deg
-from tasks.synth.render import CREASE_ANGLE_DEG, OBJECT, corner_normals
+from storage.cameras import CameraRig
+from tasks.synth.render import CREASE_ANGLE_DEG, OBJECT, Lighting, Renderer, SceneMesh, corner_normals
 
 
 def synth(tmp_path: Path, name: str = "syn", landing: Path | None = None, **kw):
@@ -211,3 +212,28 @@ def test_shading_normals_keep_sharp_edges_and_smooth_curved_surfaces() -> None:
     for v in range(len(box.vertices)):
         at_v = smooth[box.faces.reshape(-1) == v]
         assert np.allclose(at_v, at_v[0]) and np.all(np.abs(at_v[0]) > 0.2)  # one blended (oblique) normal
+
+
+def test_supersampled_pixels_integrate_coverage_in_linear_light() -> None:
+    # One camera at the origin looking down +z at a white plane 1 m away whose edge x = x0 crosses
+    # column 10 a fifth of a pixel right of its centre: of that column's 3 x 3 rays only the right
+    # third hits, so its linear colour is 1/3 plane + 2/3 backdrop, while the annotations (class,
+    # depth) stay the pixel centre's, exactly as with one ray per pixel.
+    f, size = 40.0, 21
+    K = np.array([[f, 0, 10.0], [0, f, 10.0], [0, 0, 1]])
+    rig = CameraRig(["c0"], K[None], np.zeros((1, 5)), np.eye(4)[None], [size], [size])
+    sh = np.zeros((9, 3))
+    sh[0] = 0.5 / 0.282095
+    lighting = Lighting(sh, np.array([0.0, 0.0, -1.0]), np.full(3, 1.0))
+    x0 = (10.2 - 10.0) / f
+    plane = SceneMesh(np.array([[x0, -1, 1], [5, -1, 1], [5, 1, 1], [x0, 1, 1]], float), np.array([[0, 1, 2], [0, 2, 3]]),
+                      OBJECT, vertex_albedo=np.full((4, 3), 0.8), specular=0.0)
+    one, three = (Renderer(rig, lighting, supersample=s).render([plane]) for s in (1, 3))
+    assert np.array_equal(one.mask, three.mask) and np.array_equal(one.depth, three.depth)
+    assert (one.mask[0, :, 10] == 0).all() and (one.mask[0, :, 11] == OBJECT).all()
+    linear = (three.rgb[0].astype(float) / 255.0) ** 2.2
+    edge = (linear[:, 11] + 2 * linear[:, 9]) / 3  # plane and backdrop from the neighbouring columns
+    assert np.abs(linear[:, 10] - edge).max() < 0.01
+    assert np.abs(linear[:, 10] - linear[:, 9]).min() > 0.05  # and the edge column is not the backdrop
+    with pytest.raises(ValueError, match="odd"):
+        Renderer(rig, lighting, supersample=2)

@@ -48,6 +48,7 @@ class SynthConfig:
     fov_deg: float = 30.0
     distortion_k1: float = 0.0
     noise_sigma: float = 1.0  # grey levels
+    supersample: int = 3  # s x s rays per pixel, averaged in linear light (odd; 1: one ray per pixel centre)
     max_rotation_speed_deg: float = 150.0
     mano_dir: str | None = None  # folder with MANO_RIGHT.pkl / MANO_LEFT.pkl; None = built-in hand
 
@@ -129,7 +130,8 @@ def scene_meshes(scene: SynthScene, frame: int, hand_vertices: dict[str, np.ndar
 
 
 def render_frames(scene: SynthScene) -> Iterator[FrameRender]:
-    renderer = Renderer(scene.rig, scene.lighting, scene.config.noise_sigma, scene.config.seed + 2)
+    renderer = Renderer(scene.rig, scene.lighting, scene.config.noise_sigma, scene.config.seed + 2,
+                        scene.config.supersample)
     hand_vertices = {side: posed_vertices(hand, track) for side, (hand, track) in scene.hands.items()}
     for f in range(scene.config.frames):
         yield renderer.render(scene_meshes(scene, f, hand_vertices))

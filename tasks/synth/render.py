@@ -1,12 +1,20 @@
 """CPU ray-cast renderer of the synthetic world (open3d RaycastingScene, Embree).
 
-Per pixel centre one ray: the hit gives the class (object / left / right hand / background),
-depth along the camera z axis, the surface point, the shading normal (smooth across faces
-that meet below the mesh's crease angle: a box's edges stay sharp, hands are smooth) and albedo. Colour in linear
-light = albedo x (order-2 SH environment irradiance + a shadowed directional light) + a
-Blinn-Phong highlight of the directional light (per-object roughness and strength), then sRGB
-gamma and optional sensor noise. Lens distortion is honoured by casting rays through the
-undistorted pixel centres.
+Per pixel an s x s grid of rays (s odd; the middle one through the pixel centre): each hit gives
+the class (object / left / right hand / background), depth along the camera z axis, the surface
+point, the shading normal (smooth across faces that meet below the mesh's crease angle: a box's
+edges stay sharp, hands are smooth) and albedo. Colour in linear light = albedo x (order-2 SH
+environment irradiance + a shadowed directional light) + a Blinn-Phong highlight of the
+directional light (per-object roughness and strength). The pixel's colour is the mean of its rays'
+linear colours, as a sensor integrates light over its area, then sRGB gamma and optional sensor
+noise; class, depth and albedo are the annotations at the pixel centre. Lens distortion is
+honoured by casting rays through the undistorted sample points.
+
+Why area sampling: with one ray per pixel every edge pixel is wholly object or wholly background,
+which no camera records, while HOPG's splatting renderer blends coverage in linear light as a
+sensor does. Against such aliased images the blend reads as a dilated silhouette wherever the
+object is brighter than what lies behind it (a sun-lit top), and the fit pays for it by moving
+the object away from the cameras (benchmarks/RESULTS.md, 2026-12-20).
 """
 
 from __future__ import annotations
@@ -71,10 +79,19 @@ class Lighting:
 
 # ---- rays -----------------------------------------------------------------------------------
 
-def camera_rays(rig: CameraRig, view: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unit ray directions in the camera frame [H*W, 3] through each pixel centre (undistorted),
-    and their z components (to turn ray length into depth)."""
-    d = pixel_rays(rig.K[view], rig.dist[view], int(rig.width[view]), int(rig.height[view]))
+def camera_rays(rig: CameraRig, view: int, supersample: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Unit ray directions in the camera frame through an s x s grid of points in each pixel
+    (undistorted), pixel-major: [H*W*s*s, 3], the s*s rays of pixel p at rows p*s*s...; and their
+    z components (to turn ray length into depth). With s odd the middle ray of each pixel goes
+    through its centre; s = 1 is one ray per pixel centre."""
+    s, w, h = supersample, int(rig.width[view]), int(rig.height[view])
+    if s < 1 or s % 2 == 0:
+        raise ValueError(f"supersample must be an odd number >= 1 (a ray through each pixel centre), got {s}")
+    K = np.array(rig.K[view], np.float64)
+    K[:2, :] *= s  # the same camera with s x s smaller pixels; pixel centres stay at integers
+    K[:2, 2] += 0.5 * s - 0.5
+    d = pixel_rays(K, rig.dist[view], w * s, h * s)
+    d = d.reshape(h, s, w, s, 3).transpose(0, 2, 1, 3, 4).reshape(-1, 3)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return d, d[:, 2].copy()
 
@@ -133,16 +150,22 @@ class FrameRender:
 
 
 class Renderer:
-    """Renders frames of one rig; ray directions are computed once per camera."""
+    """Renders frames of one rig; ray directions are computed once per camera.
 
-    def __init__(self, rig: CameraRig, lighting: Lighting, noise_sigma: float = 0.0, seed: int = 0) -> None:
+    ``supersample`` s (odd): s x s rays per pixel, their linear colours averaged (see the module's
+    docstring); the annotations come from each pixel's middle ray.
+    """
+
+    def __init__(self, rig: CameraRig, lighting: Lighting, noise_sigma: float = 0.0, seed: int = 0,
+                 supersample: int = 1) -> None:
         self.rig, self.lighting, self.noise_sigma = rig, lighting, noise_sigma
         self.rng = np.random.default_rng(seed)
         self.H, self.W = int(rig.height[0]), int(rig.width[0])
-        dirs, self.ray_z = zip(*(camera_rays(rig, v) for v in range(len(rig))))
+        self.supersample = supersample
+        dirs, self.ray_z = zip(*(camera_rays(rig, v, supersample) for v in range(len(rig))))
         R = rig.world_to_cam[:, :3, :3]
         self.world_dirs = np.concatenate([d @ R[v] for v, d in enumerate(dirs)]).astype(np.float32)
-        self.origins = np.repeat(rig.centers, self.H * self.W, axis=0).astype(np.float32)
+        self.origins = np.repeat(rig.centers, self.H * self.W * supersample ** 2, axis=0).astype(np.float32)
         self.ray_z = np.concatenate(self.ray_z)
         self.backdrop = lighting.radiance(self.world_dirs.astype(np.float64)) * 0.6  # the studio walls
 
@@ -199,7 +222,11 @@ class Renderer:
         highlight = spec * (shininess + 8) / (8 * np.pi) * np.clip(np.einsum("nd,nd->n", normals, half), 0, 1) ** shininess
         linear[idx] = albedo[idx] * diffuse + (highlight * ndl)[:, None] * self.lighting.sun_colour
 
-        srgb = np.clip(linear, 0, 1) ** (1 / 2.2) * 255.0
+        samples = self.supersample ** 2
+        linear = linear.reshape(-1, samples, 3).mean(axis=1).clip(0, 1)  # the sensor's integral, then its full well
+        centre = slice(samples // 2, None, samples)  # each pixel's middle ray
+        label, depth, albedo = label[centre], depth[centre], albedo[centre]
+        srgb = linear ** (1 / 2.2) * 255.0
         if self.noise_sigma > 0:
             srgb += self.rng.normal(scale=self.noise_sigma, size=srgb.shape)
         rgb = np.clip(np.round(srgb), 0, 255).astype(np.uint8)
