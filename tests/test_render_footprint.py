@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from models.hopg.render import render
-from models.hopg.render.types import ALPHA_MIN
+from models.hopg.render.types import ALPHA_MIN, ANTIALIAS_LOWPASS_VAR, LOWPASS_VAR
 
 W, H = 41, 33
 FX, FY, CX, CY = 60.0, 45.0, 20.3, 15.7
@@ -114,24 +115,33 @@ def test_bbox_keeps_every_contributing_pixel() -> None:
 
 
 def test_antialias_keeps_the_alpha_mass_of_a_tiny_splat() -> None:
-    """With ``antialias`` a sub-pixel splat's low-pass disk is scaled by sqrt(det S) / (1/2) (S its
-    pixel covariance), so its alpha mass is its true footprint's, o 2 pi sqrt(det S), not the
-    low-pass disk's o 2 pi / 2; a splat pixels wide keeps its alpha exactly."""
+    """With ``antialias`` a sub-pixel splat renders as the narrow low-pass disk of variance
+    s = ANTIALIAS_LOWPASS_VAR, scaled by sqrt(det S) / s (S its pixel covariance), so its alpha mass
+    is its true footprint's, o 2 pi sqrt(det S), not the disk's o 2 pi s; a splat pixels wide
+    keeps its alpha exactly."""
     theta, scales, mean, opacity = 0.3, (0.004, 0.006), (0.031, 0.017, 2.0), 0.9  # 0.12 x 0.135 px
     w2c, K = _camera()
     aa = render(*_facing_splat(theta, scales, mean, opacity), w2c, K, W, H, backend="tile", antialias=True)
     centre, cov = _analytic_ellipse(theta, scales, mean)
-    factor = torch.linalg.det(cov).sqrt() / 0.5
+    s = ANTIALIAS_LOWPASS_VAR
+    factor = torch.linalg.det(cov).sqrt() / s
+    assert 0.1 < float(factor) < 1.0
     xs, ys = _pixel_grid()
-    expected = opacity * factor * torch.exp(-((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2))
+    expected = opacity * factor * torch.exp(-((xs - centre[0]) ** 2 + (ys - centre[1]) ** 2) / (2 * s))
     expected = torch.where(expected >= ALPHA_MIN, expected, torch.zeros_like(expected))
     assert (aa.alpha[0] - expected).abs().max() < 1e-9
     true_mass = opacity * 2 * math.pi * torch.linalg.det(cov).sqrt()
-    assert abs(float(opacity * factor * math.pi / true_mass) - 1.0) < 1e-12  # before the 1/255 cut
+    assert abs(float(opacity * factor * 2 * math.pi * s / true_mass) - 1.0) < 1e-12  # before the 1/255 cut
     plain = render(*_facing_splat(theta, scales, mean, opacity), w2c, K, W, H, backend="tile")
-    assert plain.alpha.sum() > 10 * true_mass  # without it the low-pass dilates the splat
+    assert plain.alpha.sum() > 10 * true_mass  # without it the 2DGS low-pass dilates the splat
+    # The explicit variance: the 2DGS disk with the compensation gives the same mass on a wider disk.
+    wide = render(*_facing_splat(theta, scales, mean, opacity), w2c, K, W, H, backend="tile", antialias=True,
+                  lowpass_var=LOWPASS_VAR)
+    assert (wide.alpha[0] > ALPHA_MIN).sum() > 2 * (aa.alpha[0] > ALPHA_MIN).sum()
     big = _facing_splat(0.6, (0.2, 0.1), (0.05, -0.03, 2.0), 0.8)
     assert torch.equal(render(*big, w2c, K, W, H, backend="tile", antialias=True).alpha, render(*big, w2c, K, W, H).alpha)
+    with pytest.raises(ValueError, match="positive"):
+        render(*big, w2c, K, W, H, backend="tile", lowpass_var=0.0)
 
 
 def test_antialias_fades_an_edge_on_splat_with_finite_gradients() -> None:

@@ -19,6 +19,7 @@ import torch
 from models.hopg.render import gsplat_backend, render
 from models.hopg.render.geometry import lowpass_compensation
 from models.hopg.render.scenes import sphere_scene
+from models.hopg.render.types import LOWPASS_VAR
 
 
 def _fake_rasterization_2dgs(
@@ -78,9 +79,10 @@ def test_gsplat_glue_matches_tile(fake_gsplat: None) -> None:
 def test_gsplat_glue_renders_per_view_opacities_view_by_view(fake_gsplat: None) -> None:
     scene = sphere_scene(2000, 3, 40, 32, dtype=torch.float32)
     inputs = gsplat_backend.prepare_inputs(*scene.args(), background=0.2)
-    inputs = replace(inputs, opacities=inputs.opacities * lowpass_compensation(inputs))  # as render(antialias=True)
+    # As render(antialias=True) does for gsplat, whose kernel keeps the 2DGS disk (LOWPASS_VAR).
+    inputs = replace(inputs, opacities=inputs.opacities * lowpass_compensation(inputs))
     via = gsplat_backend.render_gsplat(inputs)
-    ref = render(*scene.args(), background=0.2, backend="tile", antialias=True)
+    ref = render(*scene.args(), background=0.2, backend="tile", antialias=True, lowpass_var=LOWPASS_VAR)
     for name in ("color", "alpha", "depth", "label_alpha"):
         assert (getattr(via, name) - getattr(ref, name)).abs().max() < 1e-5, name
     assert via.alpha.shape[0] == 3

@@ -10,6 +10,8 @@ One entry point, :func:`render`, with interchangeable backends:
 
 from __future__ import annotations
 
+import functools
+import logging
 from dataclasses import replace
 from typing import Literal
 
@@ -20,7 +22,15 @@ from .dense import render_dense
 from .geometry import lowpass_compensation
 from .gsplat_backend import GsplatUnavailableError, gsplat_available, render_gsplat
 from .tile import render_tile
-from .types import NUM_LABELS, RenderInputs, RenderOutput, prepare_inputs
+from .types import ANTIALIAS_LOWPASS_VAR, LOWPASS_VAR, NUM_LABELS, RenderInputs, RenderOutput, prepare_inputs
+
+_LOG = logging.getLogger(__name__)
+
+
+@functools.cache
+def _log_once(message: str) -> None:
+    _LOG.warning(message)
+
 
 Backend = Literal["auto", "tile", "dense", "gsplat"]
 
@@ -57,6 +67,7 @@ def render(
     checkpoint_batches: bool | None = None,
     backdrop: Tensor | None = None,
     antialias: bool = False,
+    lowpass_var: float | None = None,
 ) -> RenderOutput:
     """Render V views of N surfels; differentiable w.r.t. all float inputs.
 
@@ -87,7 +98,11 @@ def render(
             Tile and dense backends only.
         antialias: Scale each splat's opacity per view by ``geometry.lowpass_compensation``,
             so sub-pixel and edge-on surfels do not dilate silhouettes (after Mip-Splatting's
-            compensation of the 2DGS low-pass). Same result on every backend.
+            compensation of the 2DGS low-pass), on the narrower disk ``ANTIALIAS_LOWPASS_VAR``.
+        lowpass_var: Variance (px^2) of the screen-space low-pass that every footprint is
+            at least (None: ``ANTIALIAS_LOWPASS_VAR`` with ``antialias``, else 2DGS's
+            ``LOWPASS_VAR`` = 0.5). gsplat's CUDA kernel has its own 0.5, which it keeps
+            (logged once), so its antialiased renders differ from tile's near silhouettes.
 
     Returns:
         :class:`RenderOutput` with [V, H, W(, ...)] maps: color, alpha, depth,
@@ -98,9 +113,19 @@ def render(
         means, quats, scales, opacities, colors, labels, world_to_cam, K, width, height,
         background, near, far, num_labels, backdrop,
     )
+    chosen = resolve_backend(backend, means.device)
+    if lowpass_var is None and antialias:
+        lowpass_var = ANTIALIAS_LOWPASS_VAR
+    if lowpass_var is not None and lowpass_var <= 0:
+        raise ValueError(f"lowpass_var must be positive, got {lowpass_var}")
+    if lowpass_var is not None and chosen == "gsplat" and lowpass_var != LOWPASS_VAR:
+        _log_once(f"gsplat's 2DGS kernel has a fixed low-pass of {LOWPASS_VAR} px^2; lowpass_var={lowpass_var} "
+                  "applies to the tile and dense backends only")
+        lowpass_var = None
+    if lowpass_var is not None:
+        inp = replace(inp, lowpass_var=float(lowpass_var))
     if antialias:
         inp = replace(inp, opacities=inp.opacities * lowpass_compensation(inp))
-    chosen = resolve_backend(backend, means.device)
     if chosen == "gsplat" and backdrop is not None:
         raise ValueError("the gsplat backend takes no backdrop: render the background splats with the others")
     if chosen == "gsplat":

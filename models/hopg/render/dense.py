@@ -16,7 +16,7 @@ from torch.utils.checkpoint import checkpoint
 
 from .composite import RAW_EXTRA, composite, finalize, splat_features
 from .geometry import project_splats, surfel_alpha
-from .types import GRAZING_COS, LOWPASS_VAR, RenderInputs, RenderOutput
+from .types import GRAZING_COS, RenderInputs, RenderOutput
 
 
 def render_dense(inp: RenderInputs, max_pairs: int = 1 << 21) -> RenderOutput:
@@ -56,12 +56,12 @@ def render_dense(inp: RenderInputs, max_pairs: int = 1 << 21) -> RenderOutput:
             if torch.is_grad_enabled() and any(a.requires_grad for a in args):
                 parts.append(
                     checkpoint(
-                        _dense_chunk, x, y, rn, *args, near=inp.near, far=inp.far,
+                        _dense_chunk, x, y, rn, *args, near=inp.near, far=inp.far, lowpass_var=inp.lowpass_var,
                         use_reentrant=False,
                     )
                 )
             else:
-                parts.append(_dense_chunk(x, y, rn, *args, near=inp.near, far=inp.far))
+                parts.append(_dense_chunk(x, y, rn, *args, near=inp.near, far=inp.far, lowpass_var=inp.lowpass_var))
         views.append(torch.cat(parts, dim=0))
     raw = torch.stack(views).reshape(inp.num_views, h, w, -1)
     return finalize(raw, inp, proj.valid)
@@ -79,6 +79,7 @@ def _dense_chunk(
     feats: Tensor,
     near: float,
     far: float,
+    lowpass_var: float,
 ) -> Tensor:
     """Raw sums for P pixels (x, y, |K^-1 (x, y, 1)|: [P, 1]) against all K sorted splats."""
     ndotr = (ray_normal[None, :, 0] * x + ray_normal[None, :, 1] * y + ray_normal[None, :, 2]).abs()
@@ -91,7 +92,7 @@ def _dense_chunk(
         ph[..., 0],
         ph[..., 1],
         ph[..., 2],
-        (dx * dx + dy * dy) / LOWPASS_VAR,
+        (dx * dx + dy * dy) / lowpass_var,
         opacities[None, :],
         (depth_row[None, :, 0], depth_row[None, :, 1], depth_row[None, :, 2]),
         near,

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .types import ALPHA_MAX, ALPHA_MIN, LOWPASS_VAR, RenderInputs
+from .types import ALPHA_MAX, ALPHA_MIN, RenderInputs
 
 #: Bounding boxes are padded by this many pixels so rounding never drops a pixel
 #: that the dense reference would still light up (alpha right at 1/255).
@@ -94,7 +94,7 @@ def project_splats(inp: RenderInputs) -> ProjectedSplats:
     plane_dist = (normals * mu_c).sum(-1).abs()
     ray_normal = torch.einsum("vji,vnj->vni", torch.linalg.inv(inp.K), normals)
     with torch.no_grad():
-        bbox = splat_bbox(T.detach(), means2d.detach(), inp.opacities.detach())
+        bbox = splat_bbox(T.detach(), means2d.detach(), inp.opacities.detach(), inp.lowpass_var)
         x_lo = torch.ceil(bbox[..., 0]).clamp(min=0)
         x_hi = torch.floor(bbox[..., 1]).clamp(max=inp.width - 1)
         y_lo = torch.ceil(bbox[..., 2]).clamp(min=0)
@@ -120,7 +120,7 @@ def project_splats(inp: RenderInputs) -> ProjectedSplats:
     )
 
 
-def splat_bbox(T: Tensor, means2d: Tensor, opacities: Tensor) -> Tensor:
+def splat_bbox(T: Tensor, means2d: Tensor, opacities: Tensor, lowpass_var: float) -> Tensor:
     """Screen box of the pixels where a splat's alpha can reach 1/255.
 
     The surfel is cut at the radius ``k`` (in sigmas) where opacity * G = 1/255,
@@ -157,7 +157,7 @@ def splat_bbox(T: Tensor, means2d: Tensor, opacities: Tensor) -> Tensor:
     x1 = torch.where(bounded, cx + hx, big)
     y0 = torch.where(bounded, cy - hy, -big)
     y1 = torch.where(bounded, cy + hy, big)
-    r_lp = (LOWPASS_VAR * k2).sqrt()
+    r_lp = (lowpass_var * k2).sqrt()
     mx, my = means2d[..., 0], means2d[..., 1]
     pad = _BBOX_PAD_PX
     return torch.stack(
@@ -189,7 +189,7 @@ def surfel_alpha(
     ray, so (u, v) = (ph_x, ph_y) / ph_z. The 2DGS low-pass rule takes the larger
     of the surfel Gaussian and a screen Gaussian of variance 1/2 px^2 around the
     projected centre, i.e. the smaller of the exponents u^2 + v^2 and ``rho2d``
-    (= |pixel - centre|^2 / LOWPASS_VAR). The branch is chosen without dividing,
+    (= |pixel - centre|^2 / the low-pass variance). The branch is chosen without dividing,
     so edge-on splats (ph_z -> 0) fall back to the screen Gaussian without
     inf/NaN in values or gradients. Pairs on the screen branch take the centre
     depth, since their ray-plane hit is ill-conditioned; so do grazing pairs
@@ -230,11 +230,15 @@ def lowpass_compensation(inp: RenderInputs) -> Tensor:
     area, and the fit paid for that margin by moving the object away from the cameras
     (RESULTS.md, 2026-12-19 22:40). In the spirit of Mip-Splatting's compensation of its 2D
     filter, the opacity is scaled by ``min(1, sqrt(det S) / s)``: S the surfel's screen
-    covariance (affine projection at its centre, px^2) and s = ``LOWPASS_VAR``. A surfel whose
+    covariance (affine projection at its centre, px^2) and s = ``inp.lowpass_var``. A surfel whose
     footprint falls back to the low-pass disk then keeps the alpha mass of its own footprint
     (o 2 pi sqrt(det S)); one at least as large as the disk, which 2DGS's max() leaves
     undilated, is untouched (Mip-Splatting's sqrt(det S / det(S + sI)) is made for a
     convolution and would dim a 2-px splat by 5 %). Edge-on surfels (det S = 0) vanish.
+
+    Mass is kept, but not shape: a surfel near a silhouette, thin across it, still spreads its
+    mass over the whole disk, half of it outwards, so the compensation leaves a margin of about
+    the disk's radius. A smaller disk (``lowpass_var``) narrows it; see ``FitConfig.lowpass_var``.
     """
     R, t = inp.world_to_cam[:, :3, :3], inp.world_to_cam[:, :3, 3]
     mu = torch.einsum("vij,nj->vni", R, inp.means) + t[:, None]  # [V, N, 3]
@@ -250,4 +254,4 @@ def lowpass_compensation(inp: RenderInputs) -> Tensor:
     a = screen(rot[:, :, 0] * inp.scales[:, :1])
     b = screen(rot[:, :, 1] * inp.scales[:, 1:])
     root_det = (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]).abs()  # sqrt(det S) without a sqrt at 0
-    return (root_det / LOWPASS_VAR).clamp(max=1.0)
+    return (root_det / inp.lowpass_var).clamp(max=1.0)

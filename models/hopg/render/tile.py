@@ -25,7 +25,7 @@ from torch.utils.checkpoint import checkpoint
 
 from .composite import RAW_EXTRA, composite, composite_fused, finalize, splat_features
 from .geometry import ProjectedSplats, project_splats, surfel_alpha
-from .types import GRAZING_COS, LOWPASS_VAR, RenderInputs, RenderOutput
+from .types import GRAZING_COS, RenderInputs, RenderOutput
 
 #: Columns of the per-splat linear map of (x, y, 1), see ``_pack_params``.
 _LIN_OUT: int = 6
@@ -80,7 +80,7 @@ def render_tile(
     v, n = inp.num_views, inp.num_splats
     feats = splat_features(inp, proj.normals, proj.plane_dist)
     feats = feats.reshape(v * n, feats.shape[-1])
-    lin, prm = _pack_params(proj, inp.opacities)
+    lin, prm = _pack_params(proj, inp.opacities, inp.lowpass_var)
     kinv = torch.linalg.inv(inp.K.detach())
     bins = bin_splats(proj, tile_size, inp.width, inp.height)
     n_tiles = bins.tiles_x * bins.tiles_y
@@ -143,7 +143,7 @@ def static_backdrop(inp: RenderInputs, tile_size: int = 4, max_pairs: int = 1 <<
     proj = project_splats(inp)
     v, n, c = inp.num_views, inp.num_splats, inp.num_channels
     feats = splat_features(inp, proj.normals, proj.plane_dist)[..., c:].reshape(v * n, -1)
-    lin, prm = _pack_params(proj, inp.opacities)
+    lin, prm = _pack_params(proj, inp.opacities, inp.lowpass_var)
     kinv = torch.linalg.inv(inp.K)
     bins = bin_splats(proj, tile_size, inp.width, inp.height)
     n_tiles = bins.tiles_x * bins.tiles_y
@@ -263,17 +263,17 @@ def _ray_norms(kinv: Tensor, pix: Tensor) -> Tensor:
     return torch.bmm(pix, kinv.transpose(1, 2)).norm(dim=-1)
 
 
-def _pack_params(proj: ProjectedSplats, opacities: Tensor) -> tuple[Tensor, Tensor]:
+def _pack_params(proj: ProjectedSplats, opacities: Tensor, lowpass_var: float) -> tuple[Tensor, Tensor]:
     """Per-(view, splat) parameters (``opacities`` [V, N]), flattened to V * N rows.
 
     Returns:
         lin: [V * N, 3, 6]; row r multiplies pixel coordinate (x, y, 1)[r] and the
             six columns produce ph_x, ph_y, ph_z (adj(T) q), n . K^-1 q, and the
-            offsets (x - mx, y - my) scaled by 1 / sqrt(LOWPASS_VAR).
+            offsets (x - mx, y - my) scaled by 1 / sqrt(lowpass_var).
         prm: [V * N, 4]: depth_row (e0, e1, e2) and opacity.
     """
     v, n = proj.depths.shape
-    sigma = LOWPASS_VAR**-0.5
+    sigma = lowpass_var**-0.5
     one = torch.full_like(proj.depths, sigma)
     zero = torch.zeros_like(proj.depths)
     mx, my = proj.means2d.unbind(-1)

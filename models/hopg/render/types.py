@@ -19,8 +19,16 @@ from torch import Tensor
 ALPHA_MIN: float = 1.0 / 255.0
 #: Alpha is clamped to this so transmittance never reaches exactly 0 (2DGS).
 ALPHA_MAX: float = 0.99
-#: Variance (px^2) of the 2DGS screen-space low-pass Gaussian, sigma = sqrt(2)/2 px.
+#: Variance (px^2) of the 2DGS screen-space low-pass Gaussian, sigma = sqrt(2)/2 px: the rule of
+#: 2DGS and of gsplat's kernel, and the default of every render (``RenderInputs.lowpass_var``).
 LOWPASS_VAR: float = 0.5
+#: The low-pass variance (px^2) of antialiased renders (``render(..., antialias=True)``). With the
+#: mass-keeping compensation the disk's only job is to let a sub-pixel splat reach a pixel centre
+#: (sigma 0.32 px: 8 % of its peak at the farthest point, 0.71 px away), and a narrower disk spills
+#: less past silhouettes: on the benchmark torus the first pixel outside renders at alpha 0.21 against
+#: 0.44 with 0.5 (true coverage 0.095), and the object's drift from exact inputs is 0.88 mm against
+#: 1.35 (0.2: 1.09, 0.05: 0.76); RESULTS.md, 2026-12-20 07:55.
+ANTIALIAS_LOWPASS_VAR: float = 0.1
 #: Pairs whose ray meets the splat plane at |cos| below this use the low-pass
 #: branch: there the ray-plane hit is ill-conditioned (d(u,v)/dparams ~ 1/cos)
 #: and the surfel is a sub-pixel sliver anyway. Not in 2DGS; keeps edge-on
@@ -56,6 +64,8 @@ class RenderInputs:
         backdrop: Raw sums of splats lying behind every input splat (a static
             background), composited under the inputs' transmittance before
             finalising; layout as :func:`composite.composite`'s output. [V, H, W, D] or None
+        lowpass_var: Variance (px^2) of the screen-space low-pass Gaussian that a splat's
+            footprint never falls below (2DGS: 0.5).
     """
 
     means: Tensor
@@ -73,6 +83,7 @@ class RenderInputs:
     far: float
     num_labels: int
     backdrop: Tensor | None = None
+    lowpass_var: float = LOWPASS_VAR
 
     @property
     def num_views(self) -> int:
