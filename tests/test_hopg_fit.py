@@ -106,9 +106,8 @@ def test_the_normal_term_shapes_the_splats_but_does_not_move_the_object_poses(pr
 
 
 def test_pose_ramp_shrinks_the_first_pose_steps_by_its_fraction(problem) -> None:
-    # Adam's first step is lr per coordinate whatever the gradient's size; with one second moment
-    # per pose vector (VectorAdam) it is lr g / rms(g), of norm exactly sqrt(3) lr. So the first
-    # pose step after the warm-up has norm sqrt(3) times the rate; with a 4-step ramp a quarter.
+    # Adam's first step on a parameter is lr per coordinate whatever the gradient's size, so the
+    # first pose step after the warm-up is exactly the rate; with a 4-step ramp it is a quarter.
     from dataclasses import replace
 
     from models.hopg.fit import SceneFit
@@ -122,9 +121,9 @@ def test_pose_ramp_shrinks_the_first_pose_steps_by_its_fraction(problem) -> None
         fit.run(1)
         assert float(fit.obj.pose_translation.detach().abs().max()) == 0.0  # held in the warm-up
         fit.run(2)
-        first[ramp] = (float(fit.obj.pose_rotation.detach().norm(dim=-1).max()),
-                       float(fit.obj.pose_translation.detach().norm(dim=-1).max()))
-    lr_step = 0.1 ** (1 / 3) * 3 ** 0.5  # the exponential decay at step 1 of 4 (final factor 0.1)
+        first[ramp] = (float(fit.obj.pose_rotation.detach().abs().max()),
+                       float(fit.obj.pose_translation.detach().abs().max()))
+    lr_step = 0.1 ** (1 / 3)  # the exponential decay at step 1 of 4 (final factor 0.1)
     assert first[0][0] == pytest.approx(2e-3 * lr_step, rel=1e-3) and first[0][1] == pytest.approx(3e-4 * lr_step, rel=1e-3)
     assert first[4][0] == pytest.approx(first[0][0] / 4, rel=1e-3), first
     assert first[4][1] == pytest.approx(first[0][1] / 4, rel=1e-3), first

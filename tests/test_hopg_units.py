@@ -14,7 +14,7 @@ from models.hopg.evaluate import common_pose_offset, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
 from models.hopg.losses import (dssim_loss, depth_normals, l1_loss, lpips_status, normal_depth_consistency,
                                 pose_smoothness, pyramid_l1, ssim)
-from models.hopg.optim import TemporalBatches, VectorAdam, build_optimizer, default_learning_rates
+from models.hopg.optim import TemporalBatches, build_optimizer, default_learning_rates
 from models.hopg.rigid import matrix_to_quat, quat_multiply, quat_to_matrix, rotation_angle, se3_exp, so3_exp
 from models.hopg.sh import fibonacci_sphere
 
@@ -207,38 +207,6 @@ def test_optimizer_has_one_group_per_parameter_kind_with_its_rate() -> None:
     assert {g["name"] for g in learnt.param_groups} == {"log_scales", "colour_logit"}
     frozen = build_optimizer({"object": obj}, frozen=("pose_rotation", "pose_translation"))
     assert "pose_rotation" not in {g["name"] for g in frozen.param_groups}
-
-
-def test_vector_adam_is_adam_per_coordinate_and_rotation_equivariant_per_vector() -> None:
-    g = torch.Generator().manual_seed(3)
-    grads = [torch.randn(4, 3, generator=g, dtype=F64) for _ in range(12)]
-
-    def run(vector: bool, rotate: torch.Tensor | None = None, make=VectorAdam) -> torch.Tensor:
-        p = torch.nn.Parameter(torch.zeros(4, 3, dtype=F64))
-        opt = make([{"params": [p], "lr": 1e-2, **({"vector": vector} if make is VectorAdam else {})}], eps=1e-15)
-        for grad in grads:
-            p.grad = grad if rotate is None else grad @ rotate.T
-            opt.step()
-        return p.detach()
-
-    # Groups not marked vector are torch's Adam, step for step.
-    assert torch.allclose(run(False), run(False, make=torch.optim.Adam), atol=1e-15, rtol=1e-12)
-    # Marked vector: rotating every gradient rotates the path (per-coordinate Adam does not).
-    Q = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=F64))[0]
-    assert torch.allclose(run(True, Q), run(True) @ Q.T, atol=1e-12)
-    assert not torch.allclose(run(False, Q), run(False) @ Q.T, atol=1e-4)
-    # A coordinate with a small gradient of constant sign steps in proportion, not at the full rate.
-    p = torch.nn.Parameter(torch.zeros(1, 3, dtype=F64))
-    opt = VectorAdam([{"params": [p], "lr": 1e-2, "vector": True}])
-    for _ in range(20):
-        p.grad = torch.tensor([[1.0, 1e-3, 0.0]], dtype=F64)
-        opt.step()
-    step = p.detach()[0]
-    assert abs(float(step[1]) / float(step[0]) - 1e-3) < 1e-9 and float(step[0]) < 0
-    obj = ObjectField(fibonacci_sphere(20, torch.float32), fibonacci_sphere(20, torch.float32),
-                      torch.full((20, 3), 0.5), torch.eye(4, dtype=F64)[None])
-    marked = {g["name"] for g in build_optimizer({"object": obj}).param_groups if g["vector"]}
-    assert marked == {"pose_rotation", "pose_translation"}
 
 
 def test_temporal_batches_are_five_consecutive_frames() -> None:

@@ -36,15 +36,14 @@ from .fields import BackgroundField, ObjectField
 from .hands import HandField, hand_learning_rates
 from .losses import (LossWeights, dssim_loss, l1_loss, lpips_status, normal_depth_consistency, pose_smoothness,
                      pyramid_l1)
-from .optim import TemporalBatches, VectorAdam, build_optimizer, sample_views
+from .optim import TemporalBatches, build_optimizer, sample_views
 from .render import Backend, resolve_backend
 from .scene import camera_centres, render_frame
 
 
-STATE_VERSION = 4
+STATE_VERSION = 3
 """Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position; 3: the
-background's normalised blend, whose splat sizes and meaning of colours differ; 4: one second
-moment per pose vector (``optim.VectorAdam``) and the narrower antialiased low-pass)."""
+background's normalised blend, whose splat sizes and meaning of colours differ)."""
 
 
 #: The pose parameter kinds (object and hand pose deltas): held in the warm-up, ramped after it.
@@ -245,7 +244,7 @@ class SceneFit:
             mods["hands"] = self.hands
         return mods
 
-    def _make_optimizer(self) -> VectorAdam:
+    def _make_optimizer(self) -> torch.optim.Adam:
         frozen = () if self.config.optimise_poses else ("pose_rotation", "pose_translation")
         return build_optimizer(self.modules(), {**hand_learning_rates(), **self.config.learning_rates}, frozen)
 

@@ -1,8 +1,7 @@
-"""Adam with per-parameter learning rates (vector-normalised for poses) and the temporal batch sampler (5 frames)."""
+"""Adam with per-parameter learning rates and the temporal batch sampler (5 frames)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
@@ -31,59 +30,14 @@ def _group_key(name: str, rates: dict[str, float]) -> str:
     raise KeyError(f"no learning rate for parameter {name!r}; known keys: {sorted(rates)}")
 
 
-#: Parameter kinds whose rows are 3-vectors (rotation and translation twists of the object's
-#: poses), stepped by :class:`VectorAdam` with one second moment per vector.
-VECTOR_KINDS: tuple[str, ...] = ("pose_rotation", "pose_translation")
-
-
-class VectorAdam(torch.optim.Optimizer):
-    """Adam (as ``torch.optim.Adam``, step for step) whose groups marked ``vector`` share one
-    second moment across the last axis: the mean of the squared components of each row.
-
-    Why: Adam divides each coordinate by its own gradient scale, so a direction the images barely
-    constrain moves at the full rate whenever its gradient keeps one sign, however small. The
-    object's rotation twist is a body-frame 3-vector, and for a nearly symmetric object (a torus
-    about its axis) one of its coordinates is such a direction: the poses drifted along it at
-    ~lr per visit. One scale per vector (VectorAdam, Ling et al. 2022) makes the step rotation
-    equivariant and keeps each coordinate's step in proportion to its gradient.
-    """
-
-    def __init__(self, groups: list[dict], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-15) -> None:
-        super().__init__(groups, {"lr": 1e-3, "betas": betas, "eps": eps, "vector": False})
-
-    @torch.no_grad()
-    def step(self, closure=None) -> None:  # noqa: ANN001 - torch's signature
-        if closure is not None:
-            raise ValueError("VectorAdam takes no closure")
-        for group in self.param_groups:
-            beta1, beta2 = group["betas"]
-            for p in group["params"]:
-                if p.grad is None:
-                    continue
-                grad = p.grad
-                state = self.state[p]
-                if not state:
-                    state["step"] = torch.zeros((), dtype=torch.float32)
-                    state["exp_avg"] = torch.zeros_like(p)
-                    state["exp_avg_sq"] = torch.zeros_like(p[..., :1] if group["vector"] else p)
-                state["step"] += 1
-                t = float(state["step"])
-                square = (grad * grad).mean(-1, keepdim=True) if group["vector"] else grad * grad
-                state["exp_avg"].lerp_(grad, 1 - beta1)
-                state["exp_avg_sq"].mul_(beta2).add_(square, alpha=1 - beta2)
-                denom = (state["exp_avg_sq"].sqrt() / math.sqrt(1 - beta2 ** t)).add_(group["eps"])
-                p.addcdiv_(state["exp_avg"], denom, value=-group["lr"] / (1 - beta1 ** t))
-
-
 def build_optimizer(modules: dict[str, nn.Module], rates: dict[str, float] | None = None,
-                    frozen: tuple[str, ...] = (), vector: tuple[str, ...] = VECTOR_KINDS) -> VectorAdam:
+                    frozen: tuple[str, ...] = ()) -> torch.optim.Adam:
     """Adam with one parameter group per parameter kind, each with its own learning rate.
 
     Args:
         modules: Named modules whose parameters are optimised (e.g. object, background).
         rates: Overrides of :func:`default_learning_rates`.
         frozen: Parameter kinds left out (e.g. ``("pose_rotation", "pose_translation")``).
-        vector: Parameter kinds with one second moment per row vector (:class:`VectorAdam`).
     """
     rates = {**default_learning_rates(), **(rates or {})}
     groups: dict[str, list[nn.Parameter]] = {}
@@ -92,7 +46,7 @@ def build_optimizer(modules: dict[str, nn.Module], rates: dict[str, float] | Non
             key = _group_key(pname, rates)
             if p.requires_grad and key not in frozen:
                 groups.setdefault(key, []).append(p)
-    return VectorAdam([{"params": ps, "lr": rates[k], "name": k, "vector": k in vector} for k, ps in groups.items()])
+    return torch.optim.Adam([{"params": ps, "lr": rates[k], "name": k} for k, ps in groups.items()], eps=1e-15)
 
 
 @dataclass
