@@ -41,9 +41,10 @@ from .render import Backend, resolve_backend
 from .scene import camera_centres, render_frame
 
 
-STATE_VERSION = 3
+STATE_VERSION = 4
 """Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position; 3: the
-background's normalised blend, whose splat sizes and meaning of colours differ)."""
+background's normalised blend, whose splat sizes and meaning of colours differ; 4: the narrower
+antialiased low-pass, ``render.types.ANTIALIAS_LOWPASS_VAR``, so older fits are not resumed)."""
 
 
 #: The pose parameter kinds (object and hand pose deltas): held in the warm-up, ramped after it.
