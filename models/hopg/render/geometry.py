@@ -187,7 +187,7 @@ def surfel_alpha(
 
     ``(ph_x, ph_y, ph_z)`` is the homogeneous splat-frame point hit by the pixel
     ray, so (u, v) = (ph_x, ph_y) / ph_z. The 2DGS low-pass rule takes the larger
-    of the surfel Gaussian and a screen Gaussian of variance 1/2 px^2 around the
+    of the surfel Gaussian and a screen Gaussian (variance 1/2 px^2 in 2DGS) around the
     projected centre, i.e. the smaller of the exponents u^2 + v^2 and ``rho2d``
     (= |pixel - centre|^2 / the low-pass variance). The branch is chosen without dividing,
     so edge-on splats (ph_z -> 0) fall back to the screen Gaussian without
@@ -238,7 +238,7 @@ def lowpass_compensation(inp: RenderInputs) -> Tensor:
 
     Mass is kept, but not shape: a surfel near a silhouette, thin across it, still spreads its
     mass over the whole disk, half of it outwards, so the compensation leaves a margin of about
-    the disk's radius. A smaller disk (``lowpass_var``) narrows it; see ``FitConfig.lowpass_var``.
+    the disk's radius. A smaller disk (``lowpass_var``) narrows it; see ``types.ANTIALIAS_LOWPASS_VAR``.
     """
     R, t = inp.world_to_cam[:, :3, :3], inp.world_to_cam[:, :3, 3]
     mu = torch.einsum("vij,nj->vni", R, inp.means) + t[:, None]  # [V, N, 3]
