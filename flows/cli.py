@@ -213,7 +213,7 @@ def hopg(
     capture_id: Annotated[str, typer.Argument(help="Capture id (see `hostpg ls`).")],
     profile: Annotated[str, typer.Option(help="Schedule: cpu (minutes here) | paper (30k steps, for a GPU).")] = "cpu",
     from_gt_noise: Annotated[bool, typer.Option("--from-gt-noise", help="Start from the capture's ground truth perturbed (object 3 deg / 5 mm, hand joints 10 deg, hand 5 mm) instead of track/ + host/.")] = False,
-    steps: Annotated[Optional[int], typer.Option(help="Override the profile's steps.")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Override the profile's steps (its pose warm-up and coarse-to-fine phases keep their share).")] = None,
     appearance: Annotated[str, typer.Option(help="decomposed (HOPG) | baseline (3DGS SH colour).")] = "decomposed",
     no_collisions: Annotated[bool, typer.Option("--no-collisions", help="Skip the offline collision phases.")] = False,
     arap: Annotated[str, typer.Option(help="tet (HOPG Tet-ARAP) | surface (ablation: surface ARAP of the hand skin).")] = "tet",
@@ -267,7 +267,7 @@ def run(
     model: Annotated[str, typer.Option(help="champion (registry, else shipped) | shipped | a checkpoint path.")] = "champion",
     profile: Annotated[str, typer.Option(help="HOPG schedule: cpu | paper.")] = "cpu",
     predictions: Annotated[str, typer.Option(help=_PREDICTIONS_HELP)] = "host",
-    hopg_steps: Annotated[Optional[int], typer.Option(help="Override the profile's HOPG steps.")] = None,
+    hopg_steps: Annotated[Optional[int], typer.Option(help="Override the profile's HOPG steps (its phases keep their share).")] = None,
     seed: Annotated[int, typer.Option(help="Seed of HOPG.")] = 0,
 ) -> None:
     """Process one capture: HOST -> PGO -> ICP -> HOPG -> export -> quality (a Prefect flow; re-runs skip finished stages)."""
@@ -291,7 +291,7 @@ def batch(
     model: Annotated[str, typer.Option(help="champion | shipped | a checkpoint path.")] = "champion",
     profile: Annotated[str, typer.Option(help="HOPG schedule: cpu | paper.")] = "cpu",
     predictions: Annotated[str, typer.Option(help=_PREDICTIONS_HELP)] = "host",
-    hopg_steps: Annotated[Optional[int], typer.Option(help="Override the profile's HOPG steps.")] = None,
+    hopg_steps: Annotated[Optional[int], typer.Option(help="Override the profile's HOPG steps (its phases keep their share).")] = None,
     name: Annotated[Optional[str], typer.Option(help="Batch name (the MLflow parent run).")] = None,
 ) -> None:
     """Process many captures: HOST + tracking per capture, HOPG jobs in parallel on Ray; failures are recorded, never fatal."""

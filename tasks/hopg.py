@@ -67,6 +67,8 @@ class HopgProfile:
     """Evenly spaced views never fitted, for the held-out figures."""
     lr_final_factor: float = 0.01
     pose_warmup_steps: int = 20
+    pose_decay_after_warmup: bool = False
+    """Decay the pose rates from the warm-up's end (``FitConfig.pose_decay_after_warmup``)."""
     pose_ramp_steps: int = 0
     """Steps over which the pose rates rise from 0 after the warm-up (``FitConfig.pose_ramp_steps``)."""
     coarse_to_fine_steps: int = 0
@@ -98,11 +100,23 @@ class HopgProfile:
     learning_rates: dict[str, float] = field(default_factory=dict)
     """Overrides of the default Adam rates (``optim.default_learning_rates``, ``hands.hand_learning_rates``)."""
 
+    def with_steps(self, steps: int) -> "HopgProfile":
+        """This schedule over ``steps`` steps: the pose warm-up and ramp and the coarse-to-fine
+        levels keep their share of the run (a short demo would otherwise spend all of it with the
+        poses held)."""
+        if steps < 1:
+            raise ValueError(f"hopg: steps must be >= 1, got {steps}")
+        share = steps / self.steps
+        return replace(self, steps=steps, pose_warmup_steps=round(self.pose_warmup_steps * share),
+                       pose_ramp_steps=round(self.pose_ramp_steps * share),
+                       coarse_to_fine_steps=round(self.coarse_to_fine_steps * share))
+
     def fit_config(self, seed: int, weights: LossWeights | None = None, appearance: str = "decomposed") -> FitConfig:
         return FitConfig(steps=self.steps, views_per_frame=self.views_per_frame, appearance=appearance,
                          sh_degree=self.transfer_degree if appearance == "decomposed" else None,
                          weights=weights or LossWeights(), lr_final_factor=self.lr_final_factor,
                          pose_warmup_steps=self.pose_warmup_steps, pose_ramp_steps=self.pose_ramp_steps,
+                         pose_decay_after_warmup=self.pose_decay_after_warmup,
                          coarse_to_fine_steps=self.coarse_to_fine_steps, normal_every=self.normal_every,
                          prune_every=self.prune_every,
                          background_splats=self.background_splats, collision_every=self.collision_every,
@@ -126,7 +140,12 @@ PROFILES = {
     # 1.02 deg / 1.47 mm, MPVPE 4.36 mm, against 29.87, 1.43 / 1.44, 5.07 with 150 (100); 29.28,
     # 1.01 / 1.48, 4.41 with 300 and the composited background (ad-hoc runs, RESULTS.md
     # 2026-12-20 02:10).
-    "cpu": HopgProfile("cpu", steps=300, views_per_frame=3, coarse_to_fine_steps=200, normal_every=2,
+    # Poses held for the first 60 steps (appearance settles on the perturbed poses first), their
+    # rates decayed from there, and the coarse-to-fine levels for the whole run: object 0.72 deg /
+    # 0.78 mm, MPVPE 3.06 mm, 32.93 dB against 0.82 / 0.78, 3.93, 32.05 with the 60-step warm-up
+    # alone and 0.81 / 0.76, 3.20, 32.86 before (ad-hoc runs, RESULTS.md 2026-12-21 12:30).
+    "cpu": HopgProfile("cpu", steps=300, views_per_frame=3, pose_warmup_steps=60, pose_decay_after_warmup=True,
+                       coarse_to_fine_steps=300, normal_every=2,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
                                        "hand_pose": 6e-3, "hand_transl": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
@@ -184,7 +203,7 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
     if arap not in ARAP_KINDS:
         raise ValueError(f"hopg: arap must be one of {ARAP_KINDS}, got {arap!r}")
     if steps is not None:
-        prof = replace(prof, steps=steps)
+        prof = prof.with_steps(steps)
     if isinstance(capture, str):
         if captures is None:
             raise HopgInputError(f"capture {capture!r}: pass the CaptureStore to open it by id")

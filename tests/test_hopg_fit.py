@@ -105,9 +105,10 @@ def test_the_normal_term_shapes_the_splats_but_does_not_move_the_object_poses(pr
     assert moved[True][0] > 1e-4 and moved[True][1] > 1e-5, moved
 
 
-def test_pose_ramp_shrinks_the_first_pose_steps_by_its_fraction(problem) -> None:
+def test_pose_ramp_and_decay_set_the_first_pose_steps(problem) -> None:
     # Adam's first step on a parameter is lr per coordinate whatever the gradient's size, so the
-    # first pose step after the warm-up is exactly the rate; with a 4-step ramp it is a quarter.
+    # first pose step after the warm-up is exactly the rate: decayed from step 0 by default, the
+    # full rate when the decay starts at the warm-up's end, and a quarter of it with a 4-step ramp.
     from dataclasses import replace
 
     from models.hopg.fit import SceneFit
@@ -115,18 +116,21 @@ def test_pose_ramp_shrinks_the_first_pose_steps_by_its_fraction(problem) -> None
     cfg = FitConfig(steps=4, views_per_frame=2, background_splats=0, pose_warmup_steps=1, prune_every=0,
                     backend="tile")
     first = {}
-    for ramp in (0, 4):
+    for ramp, after in ((0, False), (4, False), (0, True)):
         fit = SceneFit(problem.images, problem.K, problem.world_to_cam, problem.init_poses, problem.points,
-                       problem.normals, problem.colours, TRAIN, replace(cfg, pose_ramp_steps=ramp))
+                       problem.normals, problem.colours, TRAIN,
+                       replace(cfg, pose_ramp_steps=ramp, pose_decay_after_warmup=after))
         fit.run(1)
         assert float(fit.obj.pose_translation.detach().abs().max()) == 0.0  # held in the warm-up
         fit.run(2)
-        first[ramp] = (float(fit.obj.pose_rotation.detach().abs().max()),
-                       float(fit.obj.pose_translation.detach().abs().max()))
+        first[ramp, after] = (float(fit.obj.pose_rotation.detach().abs().max()),
+                              float(fit.obj.pose_translation.detach().abs().max()))
     lr_step = 0.1 ** (1 / 3)  # the exponential decay at step 1 of 4 (final factor 0.1)
-    assert first[0][0] == pytest.approx(2e-3 * lr_step, rel=1e-3) and first[0][1] == pytest.approx(3e-4 * lr_step, rel=1e-3)
-    assert first[4][0] == pytest.approx(first[0][0] / 4, rel=1e-3), first
-    assert first[4][1] == pytest.approx(first[0][1] / 4, rel=1e-3), first
+    plain = first[0, False]
+    assert plain[0] == pytest.approx(2e-3 * lr_step, rel=1e-3) and plain[1] == pytest.approx(3e-4 * lr_step, rel=1e-3)
+    assert first[4, False][0] == pytest.approx(plain[0] / 4, rel=1e-3), first
+    assert first[4, False][1] == pytest.approx(plain[1] / 4, rel=1e-3), first
+    assert first[0, True][0] == pytest.approx(2e-3, rel=1e-3) and first[0, True][1] == pytest.approx(3e-4, rel=1e-3)
 
 
 def test_coarse_to_fine_levels_join_the_loss_only_for_their_steps(problem) -> None:

@@ -150,6 +150,21 @@ def test_profile_learning_rates_reach_the_optimiser_and_explicit_rates_win(store
     assert override["pose_translation"] == prof.learning_rates["pose_translation"]
 
 
+def test_fewer_steps_keep_the_schedule_phases_share() -> None:
+    # The demo runs the cpu profile for 60 steps: with the 300-step warm-up's absolute length
+    # its poses would never move.
+    from tasks.hopg import PROFILES
+
+    cpu = PROFILES["cpu"]
+    short = cpu.with_steps(cpu.steps // 5)
+    assert short.steps == cpu.steps // 5
+    assert short.pose_warmup_steps == round(cpu.pose_warmup_steps / 5) < short.steps
+    assert short.coarse_to_fine_steps == round(cpu.coarse_to_fine_steps / 5)
+    assert short.fit_config(0).pose_warmup_steps == short.pose_warmup_steps
+    with pytest.raises(ValueError, match="steps must be >= 1"):
+        cpu.with_steps(0)
+
+
 def test_the_normal_term_does_not_move_the_hands_unless_allowed(stores, cache) -> None:
     # Only the normal-depth term on: the hand poses and the pose MLP stay put unless the term may
     # move them (then they do, so the check can fail).

@@ -75,6 +75,9 @@ class FitConfig:
     """Refine the per-frame object poses (se(3) deltas)."""
     pose_warmup_steps: int = 0
     """Steps at the start with object and hand poses held (appearance settles before poses move)."""
+    pose_decay_after_warmup: bool = False
+    """Decay the pose rates over the steps after the warm-up rather than from step 0, so a long
+    warm-up does not spend the poses' large early rates while they are held."""
     pose_ramp_steps: int = 0
     """Steps over which the pose rates (object and hands) rise linearly from 0 once poses move.
     Adam's first steps are about lr whatever the gradient's size, so without a ramp poses that
@@ -259,9 +262,9 @@ class SceneFit:
         cfg, w = self.config, self.config.weights
         t0 = time.perf_counter()
         decay = cfg.lr_final_factor ** (self.step_index / max(cfg.steps - 1, 1))
-        ramp = self._pose_ramp()
+        pose_factor = self._pose_ramp() * (self._pose_decay() if cfg.pose_decay_after_warmup else decay)
         for g in self.opt.param_groups:
-            g["lr"] = self.base_lrs[g["name"]] * decay * (ramp if g["name"] in POSE_RATES else 1.0)
+            g["lr"] = self.base_lrs[g["name"]] * (pose_factor if g["name"] in POSE_RATES else decay)
         self.opt.zero_grad(set_to_none=True)
         frames = self.batches.sample()
         total = 0.0
@@ -364,6 +367,12 @@ class SceneFit:
         if cfg.pose_ramp_steps <= 0:
             return 1.0
         return min(1.0, max(0.0, (self.step_index - cfg.pose_warmup_steps + 1) / cfg.pose_ramp_steps))
+
+    def _pose_decay(self) -> float:
+        """The exponential decay of the pose rates counted from the end of the warm-up."""
+        cfg = self.config
+        moving = max(self.step_index - cfg.pose_warmup_steps, 0)
+        return cfg.lr_final_factor ** (moving / max(cfg.steps - cfg.pose_warmup_steps - 1, 1))
 
     def _object_poses_move(self) -> bool:
         return self.config.optimise_poses and self.step_index >= self.config.pose_warmup_steps
