@@ -143,7 +143,8 @@ PROFILES = {
     # Poses held for the first 60 steps (appearance settles on the perturbed poses first), their
     # rates decayed from there, and the coarse-to-fine levels for the whole run: object 0.72 deg /
     # 0.78 mm, MPVPE 3.06 mm, 32.93 dB against 0.82 / 0.78, 3.93, 32.05 with the 60-step warm-up
-    # alone and 0.81 / 0.76, 3.20, 32.86 before (ad-hoc runs, RESULTS.md 2026-12-21 12:30).
+    # alone and 0.81 / 0.76, 3.20, 32.86 before (ad-hoc runs, RESULTS.md 2026-12-21 12:30). On a second
+    # capture (seed 7) the object is 0.04 deg worse with it and the hands better (13:22 section).
     "cpu": HopgProfile("cpu", steps=300, views_per_frame=3, pose_warmup_steps=60, pose_decay_after_warmup=True,
                        coarse_to_fine_steps=300, normal_every=2,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,

@@ -151,8 +151,8 @@ def test_profile_learning_rates_reach_the_optimiser_and_explicit_rates_win(store
 
 
 def test_fewer_steps_keep_the_schedule_phases_share() -> None:
-    # The demo runs the cpu profile for 60 steps: with the 300-step warm-up's absolute length
-    # its poses would never move.
+    # The demo runs the cpu profile for 60 steps: with the full profile's 60-step warm-up its
+    # poses would never move.
     from tasks.hopg import PROFILES
 
     cpu = PROFILES["cpu"]

@@ -261,8 +261,9 @@ class SceneFit:
         """One optimisation step on the next temporal batch; returns its total loss."""
         cfg, w = self.config, self.config.weights
         t0 = time.perf_counter()
-        decay = cfg.lr_final_factor ** (self.step_index / max(cfg.steps - 1, 1))
-        pose_factor = self._pose_ramp() * (self._pose_decay() if cfg.pose_decay_after_warmup else decay)
+        decay = self._decay_from(0)
+        pose_factor = self._pose_ramp() * (self._decay_from(cfg.pose_warmup_steps) if cfg.pose_decay_after_warmup
+                                           else decay)
         for g in self.opt.param_groups:
             g["lr"] = self.base_lrs[g["name"]] * (pose_factor if g["name"] in POSE_RATES else decay)
         self.opt.zero_grad(set_to_none=True)
@@ -368,11 +369,11 @@ class SceneFit:
             return 1.0
         return min(1.0, max(0.0, (self.step_index - cfg.pose_warmup_steps + 1) / cfg.pose_ramp_steps))
 
-    def _pose_decay(self) -> float:
-        """The exponential decay of the pose rates counted from the end of the warm-up."""
+    def _decay_from(self, start: int) -> float:
+        """Factor on a rate that decays exponentially from 1 at step ``start`` to
+        ``lr_final_factor`` at the last step (1 before ``start``)."""
         cfg = self.config
-        moving = max(self.step_index - cfg.pose_warmup_steps, 0)
-        return cfg.lr_final_factor ** (moving / max(cfg.steps - cfg.pose_warmup_steps - 1, 1))
+        return cfg.lr_final_factor ** (max(self.step_index - start, 0) / max(cfg.steps - start - 1, 1))
 
     def _object_poses_move(self) -> bool:
         return self.config.optimise_poses and self.step_index >= self.config.pose_warmup_steps
