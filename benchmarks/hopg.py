@@ -44,6 +44,7 @@ from models.hopg.fit import FitConfig, SceneFit, photometric_loss
 from models.hopg.losses import LossWeights, normal_depth_consistency, pose_smoothness, psnr
 from models.hopg.optim import build_optimizer
 from models.hopg.scene import camera_centres, render_frame
+from models.hopg.sun import SunLight, rig_up
 from results import append_results, markdown_table
 from tasks.hopg_problem import HELD_OUT, Problem, build_problem
 
@@ -51,15 +52,18 @@ DEFAULT_APPEARANCES = "decomposed,baseline"
 """The fit part's appearance models; the docs picture shows both, so only that run redraws it."""
 
 
-def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: bool = False) -> tuple[float, float]:
-    """(one-off backdrop build s, seconds of one step): 5 frames x all training views, forward +
-    backward + Adam. learn_scales=True renders the background with the object every time (before)."""
+def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: bool = False,
+                   sun: bool = False) -> tuple[float, float]:
+    """(one-off backdrop build s, seconds of one step): 5 frames x the ``train`` views, forward +
+    backward + Adam. learn_scales=True renders the background with the object every time (before);
+    sun=True adds the key light with its ray-cast shadows (``models.hopg.sun``)."""
     t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
     obj = ObjectField(t(problem.points), t(problem.normals), t(problem.colours).clamp(0.02, 0.98),
                       torch.as_tensor(problem.init_poses))
     w2c, K = t(problem.world_to_cam), t(problem.K)
     bg = BackgroundField(camera_centres(w2c).mean(0), 10.0, 2000, learn_scales=learn_scales)
-    opt = build_optimizer({"object": obj, "background": bg})
+    light = SunLight(rig_up(w2c)) if sun else None
+    opt = build_optimizer({"object": obj, "background": bg, **({"sun": light} if light is not None else {})})
     target = t(problem.images) / 255.0
     H, W = target.shape[2:4]
     t0 = time.perf_counter()
@@ -72,7 +76,7 @@ def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: 
         t0 = time.perf_counter()
         opt.zero_grad()
         for f in range(5):
-            r = render_frame(obj, bg, f, w2c[train], K[train], W, H)
+            r = render_frame(obj, bg, f, w2c[train], K[train], W, H, sun=light)
             loss = photometric_loss(r.image, target[f, train], w) + w.normal * normal_depth_consistency(
                 r.output.normals, r.output.pgsr_depth, r.output.alpha, K[train])
             (loss / 5).backward()
@@ -171,18 +175,19 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
     rows = []
     for label, kw in cases:
         t0 = time.perf_counter()
-        m = run_hopg("job", assets, captures, profile=profile, **{"from_gt_noise": GtNoise(), **kw})
+        m = run_hopg("job", assets, captures, **{"profile": profile, "from_gt_noise": GtNoise(), **kw})
         wall = time.perf_counter() - t0
         if not kw and not quick and m.get("preview_png"):  # the main case's before/after picture
             shutil.copyfile(m["preview_png"], Path(__file__).resolve().parents[1] / "docs" / "hopg_job.png")
         rows.append([label, f"{wall:.0f} s", f"{m['seconds_per_step']:.2f} s ({m['seconds_per_step'] / 0.6:.1f}x the paper's 0.6 s)",
-                     f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}",
+                     f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}, "
+                     f"{m.get('object_surface_displacement_mm_after', float('nan')):.2f}",
                      f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m.get('max_penetration_mm', float('nan')):.2f}",
                      f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}",
                      f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}",
                      format_regions({r: {"psnr_db": m[f"heldout_psnr_db_{r}"], "error_share": m[f"heldout_error_share_{r}"]}
                                      for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m})])
-    rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
+    rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1 (no target)", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
                  "tet closer to 100 than surface", ""])
     note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed 5; 4 held-out views; "
             f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
@@ -227,6 +232,13 @@ def main() -> None:
             rows.append([f"{label}, background jointly rendered (before)", f"{joint_s:.1f} s", "", "", "", "", ""])
             rows.append([f"{label}, static backdrop (built once: {build_s:.1f} s)",
                          f"{step_s:.1f} s ({joint_s / step_s:.1f}x faster)", "", "", "", "", ""])
+            few = train[::6]  # the cpu profile's 3 views per frame: the key light's cost is per frame
+            _, plain_s = time_full_step(step_problem, few, args.step_reps)
+            _, sun_s = time_full_step(step_problem, few, args.step_reps, sun=True)
+            label = f"one HOPG step, 5 frames x {len(few)} views, {step_size}px, {args.points} obj + 2000 bg splats"
+            rows.append([f"{label}, static backdrop", f"{plain_s:.2f} s", "", "", "", "", ""])
+            rows.append([f"{label}, with the key light's shadows", f"{sun_s:.2f} s ({sun_s / plain_s:.2f}x)",
+                         "", "", "", "", ""])
         if "fit" in parts:
             problem = build_problem(Path(tmp) / "fit", args.size, 5, args.points, seed=args.seed)
             overrides = fit_overrides(args.set)
@@ -262,7 +274,7 @@ def main() -> None:
                                "600 deg/s peak rotation, tile backend on CPU.")
         if "job" in parts:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only)
-            header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm)",
+            header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm), surface displacement (mm)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
                       "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)",
                       "held-out PSNR by region, dB (share of the error)"]

@@ -79,7 +79,7 @@ def pose_pulls(size: int, frames: int, warmup: int, supersample: int, hands: int
         view_dirs.append((d / np.linalg.norm(d, axis=1, keepdims=True)).mean(0))
         out = render_frame(fit.obj, fit.background, f, fit.w2c[views], K, supersample * fit.width,
                            supersample * fit.height, "tile", hands=fit.hands, hand_sides=fit.sides_in(f) if hands else (),
-                           antialias=antialias)
+                           antialias=antialias, sun=fit.sun)
         pred = out.image
         if supersample > 1:
             pred = F.avg_pool2d(pred.permute(0, 3, 1, 2), supersample).permute(0, 2, 3, 1)

@@ -97,6 +97,13 @@ class HopgProfile:
     model's default, 2); the baseline colour model keeps its own degree. Degree 4 in the cpu
     profile's job: 31.44 dB, object 1.03 deg / 1.45 mm, MPVPE 3.89 mm, against 31.38, 1.00 /
     1.48, 3.95 with 2, at 1.33x the time per step (RESULTS.md, 2026-12-20 04:30)."""
+    sun_direction: tuple[float, float, float] | None = None
+    """The key light's initial direction where known (``FitConfig.sun_direction``)."""
+    view_sampling: str = "random"
+    """"random" or "spread" views per frame visit (``FitConfig.view_sampling``)."""
+    sun_light: bool = False
+    """A key light with ray-cast shadows in the decomposed appearance (``FitConfig.sun_light``);
+    the baseline appearance ablation runs without it."""
     learning_rates: dict[str, float] = field(default_factory=dict)
     """Overrides of the default Adam rates (``optim.default_learning_rates``, ``hands.hand_learning_rates``)."""
 
@@ -122,6 +129,8 @@ class HopgProfile:
                          background_splats=self.background_splats, collision_every=self.collision_every,
                          collision_iterations=self.collision_iterations, collision_self=self.collision_self,
                          backend=self.backend, antialias=self.antialias, seed=seed,
+                         sun_light=self.sun_light and appearance == "decomposed", view_sampling=self.view_sampling,
+                         sun_direction=self.sun_direction,
                          learning_rates=dict(self.learning_rates))
 
 
@@ -145,8 +154,11 @@ PROFILES = {
     # 0.78 mm, MPVPE 3.06 mm, 32.93 dB against 0.82 / 0.78, 3.93, 32.05 with the 60-step warm-up
     # alone and 0.81 / 0.76, 3.20, 32.86 before (ad-hoc runs, RESULTS.md 2026-12-21 12:30). On a second
     # capture (seed 7) the object is 0.04 deg worse with it and the hands better (13:22 section).
+    # The key light with ray-cast shadows (models/hopg/sun.py), started from the rig's up 15.6 deg
+    # off the capture's sun: 33.16 dB, object 0.66 deg / 0.72 mm, MPVPE 2.98 mm, albedo 20.15 dB
+    # against 32.92, 0.72 / 0.77, 3.05, 19.41 without (ad-hoc runs, RESULTS.md 2026-12-21 15:40).
     "cpu": HopgProfile("cpu", steps=300, views_per_frame=3, pose_warmup_steps=60, pose_decay_after_warmup=True,
-                       coarse_to_fine_steps=300, normal_every=2,
+                       coarse_to_fine_steps=300, normal_every=2, sun_light=True,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
                                        "hand_pose": 6e-3, "hand_transl": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
@@ -350,7 +362,7 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
         for f in range(F):
             r = render_frame(fit.obj, fit.background, f, fit.w2c[held_out], fit.K[held_out], fit.width, fit.height,
                              fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f),
-                             antialias=fit.config.antialias)
+                             antialias=fit.config.antialias, sun=fit.sun)
             preds.append(r.image.clamp(0, 1))
             targets.append(fit.target[f, held_out])
             renders[f] = (r.image.clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
@@ -417,19 +429,24 @@ def _hand_vertices(side: str, pose: np.ndarray, transl: np.ndarray, betas: np.nd
 @torch.no_grad()
 def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: list[int]) -> dict[str, float]:
     """Object pose errors before/after, hand MPVPE before/after, albedo PSNR (held-out views)."""
-    from models.hopg.evaluate import pose_errors
+    from models.hopg.evaluate import pose_errors, surface_displacement_mm
     from tasks.gt_predictions import align_to_first_frame
     from tasks.hopg_inputs import gt_hands
 
     gt = capture.group["gt"]
     gt_poses = np.asarray(gt["object_to_world"][:], np.float64)
+    surface = trimesh.Trimesh(np.asarray(gt["object_mesh/vertices"][:], np.float64),
+                              np.asarray(gt["object_mesh/faces"][:]), process=False)
+    points = trimesh.sample.sample_surface(surface, 4000, seed=0)[0]
     if inputs.source == "track":  # tracking's canonical frame is the first frame's (R_0 = I)
+        points = points @ gt_poses[0, :3, :3].T
         gt_poses = align_to_first_frame(gt_poses)
     out: dict[str, float] = {}
     for label, poses in (("before", inputs.object_poses), ("after", fit.obj.poses().double().cpu().numpy())):
         rot, trans = pose_errors(poses, gt_poses)
         out[f"object_rotation_err_deg_{label}"] = float(np.median(rot))
         out[f"object_translation_err_mm_{label}"] = float(np.median(trans))
+        out[f"object_surface_displacement_mm_{label}"] = float(np.median(surface_displacement_mm(poses, gt_poses, points)))
     if fit.hands is not None:
         truth, present = gt_hands(capture)
         refined = fit.hands.vertices()

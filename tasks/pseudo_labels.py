@@ -142,7 +142,7 @@ def render_pseudo_labels(fit: SceneFit, config: PseudoLabelConfig = PseudoLabelC
         masks[:, f] = cls.to(torch.uint8).cpu().numpy()
         depth[:, f] = d.float().cpu().numpy()
         full = render_frame(fit.obj, fit.background, f, fit.w2c, fit.K, W, H, backend, hands=fit.hands,
-                            hand_sides=sides, antialias=fit.config.antialias)
+                            hand_sides=sides, antialias=fit.config.antialias, sun=fit.sun)
         frame_psnr[f] = psnr(full.image.clamp(0, 1), fit.target[f])
     betas = np.zeros((2, 10), np.float32)
     pose = np.zeros((F, 2, 16, 3), np.float32)

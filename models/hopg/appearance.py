@@ -203,6 +203,12 @@ class SHColourAppearance(nn.Module):
 Appearance = DecomposedAppearance | SHColourAppearance
 
 
+def light_albedo(appearance: Appearance) -> Tensor | None:
+    """The albedo a key light multiplies: the decomposed model's; None for the baseline, whose SH
+    colour already holds all the light it saw."""
+    return appearance.albedo() if isinstance(appearance, DecomposedAppearance) else None
+
+
 def make_appearance(kind: str, colours: Tensor, sh_degree: int | None = None) -> Appearance:
     """The appearance model by name: "decomposed" (HOPG; transfer/light degree, default 2) or
     "baseline" (3DGS SH colour; colour degree, default 3), initialised from linear colours [N, 3]."""

@@ -23,6 +23,24 @@ def pose_errors(estimated: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, n
     return np.degrees(np.arccos(cos)), 1000 * np.linalg.norm(estimated[:, :3, 3] - truth[:, :3, 3], axis=1)
 
 
+def surface_displacement_mm(estimated: np.ndarray, truth: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Per-frame ADD: the mean distance (mm) between the object's surface placed by the estimated
+    and by the true pose.
+
+    Why next to the angle: a rotation about an axis the object barely extends away from (the roll
+    of a thin rod, the turn of a torus about its axis) moves its surface by a fraction of a pixel,
+    so its angle says little about how far the surface is off.
+
+    Args:
+        estimated, truth: object_to_world poses. [F, 4, 4]
+        points: Area-uniform samples of the surface, in the poses' object frame. [P, 3]
+    """
+    p = np.asarray(points, np.float64)
+    delta = np.einsum("fij,pj->fpi", estimated[:, :3, :3] - truth[:, :3, :3], p)
+    delta += (estimated[:, :3, 3] - truth[:, :3, 3])[:, None]
+    return 1000 * np.linalg.norm(delta, axis=-1).mean(1)
+
+
 def common_pose_offset(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """The one rigid offset G (object frame) with ``estimated_f ~ truth_f @ G`` for all frames.
 

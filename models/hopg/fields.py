@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .appearance import Appearance, ShadingInputs, logit, make_appearance
+from .appearance import Appearance, ShadingInputs, light_albedo, logit, make_appearance
 from .rigid import frame_from_normals, matrix_to_quat, quat_multiply, quat_to_matrix, se3_exp
 from .sh import fibonacci_sphere
 
@@ -24,7 +24,8 @@ class Splats:
     """World-frame splats of one frame, ready for ``render``.
 
     Attributes: means [N, 3], quats [N, 4] wxyz, scales [N, 2], opacities [N],
-    colors [V, N, 3] linear, labels [N] int64.
+    colors [V, N, 3] linear, labels [N] int64, albedo [N, 3] linear or None: the reflectance a
+    key light (``sun.SunLight``) multiplies, for parts whose appearance separates it.
     """
 
     means: Tensor
@@ -33,11 +34,17 @@ class Splats:
     opacities: Tensor
     colors: Tensor
     labels: Tensor
+    albedo: Tensor | None = None
 
     @staticmethod
     def cat(parts: list["Splats"]) -> "Splats":
-        return Splats(*(torch.cat([getattr(p, f) for p in parts], dim=1 if f == "colors" else 0)
-                        for f in ("means", "quats", "scales", "opacities", "colors", "labels")))
+        cols = [torch.cat([getattr(p, f) for p in parts], dim=1 if f == "colors" else 0)
+                for f in ("means", "quats", "scales", "opacities", "colors", "labels")]
+        albedo = None
+        if any(p.albedo is not None for p in parts):  # parts without one reflect no key light
+            albedo = torch.cat([p.albedo if p.albedo is not None else p.means.new_zeros(len(p.means), 3)
+                                for p in parts])
+        return Splats(*cols, albedo)
 
 
 def nearest_neighbour_spacing(points: Tensor, k: int = 3, chunk: int = 4096) -> Tensor:
@@ -115,7 +122,7 @@ class ObjectField(nn.Module):
         rotations = R @ quat_to_matrix(q_local)
         colours = self.appearance(ShadingInputs(means, rotations, R, camera_centres))
         labels = torch.full((self.num_gaussians,), OBJECT_LABEL, dtype=torch.int64, device=means.device)
-        return Splats(means, quats, self.scales(), self.opacities(), colours, labels)
+        return Splats(means, quats, self.scales(), self.opacities(), colours, labels, light_albedo(self.appearance))
 
     def reflectance_splats(self, frame: int, n_views: int) -> Splats:
         """Splats coloured by the view-independent reflectance (albedo), for albedo renders."""

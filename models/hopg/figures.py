@@ -108,7 +108,7 @@ def _render_and_reflectance(fit, frame: int, view: int):
     w2c, K = _camera(fit, view)
     hands, sides = fit.hands, _hand_sides(fit, frame)
     rendered = render_frame(fit.obj, fit.background, frame, w2c, K, fit.width, fit.height, fit.config.backend,
-                            hands=hands, hand_sides=sides, antialias=fit.config.antialias)
+                            hands=hands, hand_sides=sides, antialias=fit.config.antialias, sun=fit.sun)
     reflectance = render_reflectance(fit.obj, frame, w2c, K, fit.width, fit.height, fit.config.backend,
                                      hands=hands, hand_sides=sides, antialias=fit.config.antialias)
     return rendered.image[0], reflectance

@@ -36,12 +36,13 @@ from .fields import BackgroundField, ObjectField
 from .hands import HandField, hand_learning_rates
 from .losses import (LossWeights, dssim_loss, l1_loss, lpips_status, normal_depth_consistency, pose_smoothness,
                      pyramid_l1)
-from .optim import TemporalBatches, build_optimizer, sample_views
+from .optim import SpreadViews, TemporalBatches, build_optimizer, sample_views
 from .render import Backend, resolve_backend
 from .scene import camera_centres, render_frame
+from .sun import SunLight, rig_up
 
 
-STATE_VERSION = 4
+STATE_VERSION = 5
 """Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position; 3: the
 background's normalised blend, whose splat sizes and meaning of colours differ; 4: the narrower
 antialiased low-pass, ``render.types.ANTIALIAS_LOWPASS_VAR``, so older fits are not resumed)."""
@@ -61,6 +62,9 @@ class FitConfig:
     """Frames per temporal batch (paper: 5)."""
     views_per_frame: int = 4
     """Training views rendered per frame and step (all if larger than the training set)."""
+    view_sampling: str = "random"
+    """How a visit's views are chosen: "random" (distinct, uniformly) or "spread" (one per sector
+    of the rig, each view in turn: ``optim.SpreadViews``)."""
     appearance: str = "decomposed"
     """"decomposed" (HOPG) or "baseline" (3DGS SH colour)."""
     sh_degree: int | None = None
@@ -138,12 +142,26 @@ class FitConfig:
     makes the object smaller on screen). With it, the benchmark rigid fit reaches 0.32 deg /
     0.74 mm against 0.345 / 1.01, and the cpu-profile job's object reaches 1.43 deg / 1.43 mm
     against 1.51 / 2.35 (RESULTS.md, 2026-12-19 22:52 and 23:13)."""
+    sun_light: bool = False
+    """Add a learnable key light with ray-cast shadows (``sun.SunLight``, decomposed appearance
+    only), started from the rig's up direction: hard cast shadows the SH transfer cannot hold
+    otherwise pull the object's pose."""
+    sun_strength: float = 0.5
+    """The key light's initial strength (irradiance / pi)."""
+    sun_direction: tuple[float, float, float] | None = None
+    """The key light's initial direction (towards it, world frame) where known, e.g. from the
+    studio's survey; None: the rig's up (``sun.rig_up``)."""
     seed: int = 0
     """Seed of the batch and view sampling and of the fields' initial weights."""
 
     def __post_init__(self) -> None:
         if self.normal_every < 1:
             raise ValueError(f"FitConfig.normal_every must be >= 1 (every n-th step), got {self.normal_every}")
+        if self.view_sampling not in ("random", "spread"):
+            raise ValueError(f"FitConfig.view_sampling must be 'random' or 'spread', got {self.view_sampling!r}")
+        if self.sun_light and self.appearance != "decomposed":
+            raise ValueError("FitConfig.sun_light needs the decomposed appearance (the key light multiplies its "
+                             f"albedo), got appearance={self.appearance!r}")
 
     def to_attrs(self) -> dict:
         return asdict(self)
@@ -226,11 +244,18 @@ class SceneFit:
             self.background = BackgroundField(camera_centres(self.w2c).mean(0), cfg.background_radius,
                                               cfg.background_splats, learn_scales=cfg.background_learn_scales,
                                               blend="normalised" if backdrop else "composited")
+        self.sun = None
+        if cfg.sun_light:
+            start = rig_up(self.w2c) if cfg.sun_direction is None else torch.tensor(cfg.sun_direction, device=self.device)
+            self.sun = SunLight(start, cfg.sun_strength)
         self.lpips_loss, self.lpips_report = lpips_status(cfg.lpips_weights)
         self.opt = self._make_optimizer()
         self.base_lrs = {g["name"]: g["lr"] for g in self.opt.param_groups}
         self.batches = TemporalBatches(self.n_frames, cfg.batch_frames, cfg.seed)
         self.view_gen = torch.Generator().manual_seed(cfg.seed + 1)
+        self.spread_views = (SpreadViews(self.train_views, cfg.views_per_frame, camera_centres(self.w2c).cpu(),
+                                         rig_up(self.w2c).cpu(), self.n_frames, cfg.seed)
+                             if cfg.view_sampling == "spread" else None)
         self.step_index = 0
         self.losses: list[float] = []
         self.step_seconds: list[float] = []
@@ -246,6 +271,8 @@ class SceneFit:
             mods["background"] = self.background
         if self.hands is not None:
             mods["hands"] = self.hands
+        if self.sun is not None:
+            mods["sun"] = self.sun
         return mods
 
     def _make_optimizer(self) -> torch.optim.Adam:
@@ -277,12 +304,13 @@ class SceneFit:
             posed = self.hands.posed(frames)
             leaves = {s: out.vertices.detach().requires_grad_(True) for s, out in posed.items()}
         for i, f in enumerate(frames):
-            views = sample_views(self.train_views, cfg.views_per_frame, self.view_gen)
+            views = (self.spread_views.take(f) if self.spread_views is not None
+                     else sample_views(self.train_views, cfg.views_per_frame, self.view_gen))
             frame_posed = None if posed is None else {s: replace(out, vertices=leaves[s][i:i + 1])
                                                       for s, out in posed.items()}
             rendered = render_frame(self.obj, self.background, f, self.w2c[views], self.K[views], self.width,
                                     self.height, cfg.backend, hands=self.hands, hand_sides=self.sides_in(f),
-                                    posed=frame_posed, antialias=cfg.antialias)
+                                    posed=frame_posed, antialias=cfg.antialias, sun=self.sun)
             loss = photometric_loss(rendered.image, self.target[f, views], w, self.lpips_loss, self._coarse_pools())
             if self._normal_this_step():
                 out = rendered.output
@@ -464,6 +492,8 @@ class SceneFit:
         return {"version": STATE_VERSION, "modules": {k: m.state_dict() for k, m in self.modules().items()},
                 "optimizer": self.opt.state_dict(), "base_lrs": dict(self.base_lrs),
                 "batches_position": self.batches.position, "view_rng": self.view_gen.get_state(),
+                "view_visits": (self.spread_views.visits.clone() if self.spread_views is not None
+                                else torch.zeros(0, dtype=torch.int64)),
                 "step": self.step_index, "losses": torch.tensor(self.losses, dtype=torch.float64),
                 "step_seconds": torch.tensor(self.step_seconds, dtype=torch.float64), "pruned": self.pruned,
                 "densified": self.densified, "mean_grad": self.mean_grad.clone(),
@@ -488,6 +518,8 @@ class SceneFit:
         self.base_lrs = dict(state["base_lrs"])
         self.batches.position = int(state["batches_position"])
         self.view_gen.set_state(state["view_rng"])
+        if self.spread_views is not None:
+            self.spread_views.visits = state["view_visits"].clone()
         self.step_index = int(state["step"])
         self.losses = state["losses"].tolist()
         self.step_seconds = state["step_seconds"].tolist()

@@ -63,7 +63,7 @@ from models.hand.volumetric import (
     canonical_tet_proxy,
 )
 
-from .appearance import Appearance, SHColourAppearance, ShadingInputs, logit, make_appearance
+from .appearance import Appearance, SHColourAppearance, ShadingInputs, light_albedo, logit, make_appearance
 from .fields import Splats, nearest_neighbour_spacing
 from .rigid import matrix_to_quat
 
@@ -337,7 +337,7 @@ class HandField(nn.Module):
                 root = torch.eye(3, dtype=means.dtype, device=means.device)
             colours = h.appearance(ShadingInputs(means, rot, root, camera_centres.to(means.dtype)))
             parts.append(Splats(means, quats, self.scales(side), self.opacities(side), colours,
-                                self._labels(side, means.device)))
+                                self._labels(side, means.device), light_albedo(h.appearance)))
         return Splats.cat(parts)
 
     def reflectance_splats(self, frame: int, n_views: int, posed: Mapping[str, VolumetricOutput] | None = None,

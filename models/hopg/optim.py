@@ -20,6 +20,7 @@ def default_learning_rates() -> dict[str, float]:
         "roughness_logit": 2e-2, "specular_logit": 3e-2, "specular_mlp": 5e-3,
         "sh": 2e-2, "colour_logit": 5e-2,
         "pose_rotation": 2e-3, "pose_translation": 3e-4,
+        "sun_direction": 1.5e-2, "sun_log_strength": 2e-2,
     }
 
 
@@ -98,3 +99,48 @@ def sample_views(views: list[int], count: int, generator: torch.Generator) -> li
         return list(views)
     idx = torch.randperm(len(views), generator=generator)[:count]
     return sorted(views[int(i)] for i in idx)
+
+
+class SpreadViews:
+    """Training views for each visit of a frame: one from each of ``count`` sectors of the rig
+    (cameras sorted by azimuth about the rig's up axis), each sector's views taken in turn in a
+    shuffled order, so every visit sees the object from all round and, over its visits, a frame
+    uses every view about equally often.
+
+    Why: with a few views drawn at random per visit (``sample_views``), a visit may see the object
+    from one side only, and a frame's ~25 visits in a cpu-profile job use some views several times
+    and others never. A pose direction the images constrain weakly (the turn of a near-symmetric
+    object about its axis) then follows the draw: the noise, not the images, sets where it ends.
+
+    The choice is a function of (seed, frame, visit number) alone; the state to checkpoint is the
+    visits per frame (``visits``).
+    """
+
+    def __init__(self, views: list[int], count: int, camera_centres: torch.Tensor, up: torch.Tensor,
+                 n_frames: int, seed: int) -> None:
+        self.views, self.count, self.seed = list(views), count, seed
+        self.visits = torch.zeros(n_frames, dtype=torch.int64)
+        c = camera_centres[self.views].double()
+        c = c - c.mean(0)
+        u = up.double() / up.double().norm()
+        a = torch.linalg.svd(c - (c @ u)[:, None] * u).Vh[0]  # an axis in the ring's plane
+        b = torch.linalg.cross(u, a)
+        azimuth = torch.atan2(c @ b, c @ a)
+        order = [self.views[int(i)] for i in torch.argsort(azimuth)]
+        k = min(count, len(order))
+        bounds = [round(i * len(order) / k) for i in range(k + 1)]
+        self.sectors = [order[bounds[i]:bounds[i + 1]] for i in range(k)]
+
+    def take(self, frame: int) -> list[int]:
+        """The views of ``frame``'s next visit (all of them if ``count`` >= the training views)."""
+        if self.count >= len(self.views):
+            return list(self.views)
+        visit = int(self.visits[frame])
+        self.visits[frame] += 1
+        chosen = []
+        for s, sector in enumerate(self.sectors):
+            cycle, pos = divmod(visit, len(sector))
+            key = ((self.seed * 1_000_003 + frame) * 1_000_003 + s) * 1_000_003 + cycle
+            g = torch.Generator().manual_seed(key % (2 ** 63))
+            chosen.append(sector[int(torch.randperm(len(sector), generator=g)[pos])])
+        return sorted(chosen)

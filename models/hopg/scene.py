@@ -9,6 +9,7 @@ from torch import Tensor
 from .fields import BackgroundField, ObjectField, Splats
 from .hands import HandField
 from .render import Backend, RenderOutput, render, resolve_backend
+from .sun import SunLight
 
 #: Display transfer: the captures store sRGB-like gamma-encoded colour (linear^(1/2.2)).
 DISPLAY_GAMMA = 2.2
@@ -35,7 +36,8 @@ class FrameRender:
 
 def render_frame(obj: ObjectField, background: BackgroundField | None, frame: int, world_to_cam: Tensor,
                  K: Tensor, width: int, height: int, backend: Backend = "auto", hands: HandField | None = None,
-                 hand_sides: tuple[str, ...] | None = None, posed=None, antialias: bool = True) -> FrameRender:
+                 hand_sides: tuple[str, ...] | None = None, posed=None, antialias: bool = True,
+                 sun: SunLight | None = None) -> FrameRender:
     """Render frame ``frame`` of the object (posed), the hands (if given) and the static background in V views.
 
     A background with fixed geometry is composited as a precomputed backdrop under the scene
@@ -48,6 +50,7 @@ def render_frame(obj: ObjectField, background: BackgroundField | None, frame: in
         hand_sides: The hands present in this frame (default: all of the field's).
         posed: ``hands.posed([frame])`` when the caller has it already.
         antialias: Render with the low-pass compensation (``render(..., antialias=True)``).
+        sun: A key light with cast shadows on the object and hands (``sun.SunLight``), if any.
     """
     centres = camera_centres(world_to_cam)
     parts = [obj.splats(frame, centres)]
@@ -64,6 +67,8 @@ def render_frame(obj: ObjectField, background: BackgroundField | None, frame: in
         else:
             parts.append(background.splats(len(world_to_cam)))
     s = Splats.cat(parts)
+    if sun is not None:
+        s = sun.shade(s)
     out = render(s.means, s.quats, s.scales, s.opacities, s.colors, s.labels, world_to_cam, K,
                  width, height, backend=backend, backdrop=backdrop, antialias=antialias)
     return FrameRender(out, linear_to_display(out.color))
