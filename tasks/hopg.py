@@ -99,8 +99,6 @@ class HopgProfile:
     1.48, 3.95 with 2, at 1.33x the time per step (RESULTS.md, 2026-12-20 04:30)."""
     sun_direction: tuple[float, float, float] | None = None
     """The key light's initial direction where known (``FitConfig.sun_direction``)."""
-    view_sampling: str = "random"
-    """"random" or "spread" views per frame visit (``FitConfig.view_sampling``)."""
     sun_light: bool = False
     """A key light with ray-cast shadows in the decomposed appearance (``FitConfig.sun_light``);
     the baseline appearance ablation runs without it."""
@@ -129,7 +127,7 @@ class HopgProfile:
                          background_splats=self.background_splats, collision_every=self.collision_every,
                          collision_iterations=self.collision_iterations, collision_self=self.collision_self,
                          backend=self.backend, antialias=self.antialias, seed=seed,
-                         sun_light=self.sun_light and appearance == "decomposed", view_sampling=self.view_sampling,
+                         sun_light=self.sun_light and appearance == "decomposed",
                          sun_direction=self.sun_direction,
                          learning_rates=dict(self.learning_rates))
 

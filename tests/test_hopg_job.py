@@ -26,7 +26,7 @@ from tasks.tracking_types import EXPORT_STAGE
 
 PROFILE = HopgProfile("test", steps=6, views_per_frame=2, max_size=None, pose_warmup_steps=2, prune_every=0,
                       background_splats=300, collision_iterations=60, checkpoint_every=2, tsdf_voxel_m=0.004,
-                      tsdf_frame_stride=2, backend="tile", sun_light=True, view_sampling="spread")
+                      tsdf_frame_stride=2, backend="tile", sun_light=True)
 NOISE = GtNoise(points=600, seed=1)
 
 

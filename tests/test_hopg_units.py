@@ -14,7 +14,7 @@ from models.hopg.evaluate import common_pose_offset, pose_errors
 from models.hopg.fields import BackgroundField, ObjectField
 from models.hopg.losses import (dssim_loss, depth_normals, l1_loss, lpips_status, normal_depth_consistency,
                                 pose_smoothness, pyramid_l1, ssim)
-from models.hopg.optim import SpreadViews, TemporalBatches, build_optimizer, default_learning_rates
+from models.hopg.optim import TemporalBatches, build_optimizer, default_learning_rates
 from models.hopg.rigid import matrix_to_quat, quat_multiply, quat_to_matrix, rotation_angle, se3_exp, so3_exp
 from models.hopg.sh import fibonacci_sphere
 
@@ -228,26 +228,6 @@ def test_temporal_batches_cover_every_frame_evenly_and_resume_from_their_positio
     resumed = TemporalBatches(30, 5, seed=3)
     resumed.position = 123
     assert [resumed.sample() for _ in range(5)] == drawn[123:128]
-
-
-def test_spread_views_take_one_view_per_rig_sector_and_every_view_in_turn() -> None:
-    angles = torch.arange(20, dtype=torch.float64) * (2 * math.pi / 20)
-    centres = torch.stack([torch.cos(angles), torch.sin(angles), 0.2 * (-1) ** torch.arange(20)], 1)
-    train = [v for v in range(20) if v % 5]  # 16 training views
-    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
-    spread = SpreadViews(train, 4, centres, up, n_frames=3, seed=0)
-    counts = torch.zeros(20, dtype=torch.int64)
-    for _ in range(8):  # two passes over each sector's 4 views
-        views = spread.take(1)
-        azimuths = sorted(float(angles[v]) for v in views)
-        gaps = [b - a for a, b in zip(azimuths, azimuths[1:])] + [azimuths[0] + 2 * math.pi - azimuths[-1]]
-        assert len(views) == 4 and max(gaps) < math.pi  # seen from all round, never from one side only
-        counts[views] += 1
-    assert counts[train].tolist() == [2] * 16 and int(spread.visits[1]) == 8 and int(spread.visits[0]) == 0
-    again = SpreadViews(train, 4, centres, up, n_frames=3, seed=0)
-    again.visits = spread.visits.clone()
-    assert again.take(1) == spread.take(1)  # the visit counts are the whole state
-    assert SpreadViews(train, 20, centres, up, 3, 0).take(0) == train  # more asked than there are: all
 
 
 def test_surface_displacement_of_a_rod_is_its_shift_and_small_for_a_roll() -> None:

@@ -36,13 +36,13 @@ from .fields import BackgroundField, ObjectField
 from .hands import HandField, hand_learning_rates
 from .losses import (LossWeights, dssim_loss, l1_loss, lpips_status, normal_depth_consistency, pose_smoothness,
                      pyramid_l1)
-from .optim import SpreadViews, TemporalBatches, build_optimizer, sample_views
+from .optim import TemporalBatches, build_optimizer, sample_views
 from .render import Backend, resolve_backend
 from .scene import camera_centres, render_frame
 from .sun import SunLight, rig_up
 
 
-STATE_VERSION = 5
+STATE_VERSION = 4
 """Version of :meth:`SceneFit.state_dict`'s layout (2: the epoch batch sampler's position; 3: the
 background's normalised blend, whose splat sizes and meaning of colours differ; 4: the narrower
 antialiased low-pass, ``render.types.ANTIALIAS_LOWPASS_VAR``, so older fits are not resumed)."""
@@ -62,9 +62,6 @@ class FitConfig:
     """Frames per temporal batch (paper: 5)."""
     views_per_frame: int = 4
     """Training views rendered per frame and step (all if larger than the training set)."""
-    view_sampling: str = "random"
-    """How a visit's views are chosen: "random" (distinct, uniformly) or "spread" (one per sector
-    of the rig, each view in turn: ``optim.SpreadViews``)."""
     appearance: str = "decomposed"
     """"decomposed" (HOPG) or "baseline" (3DGS SH colour)."""
     sh_degree: int | None = None
@@ -157,8 +154,6 @@ class FitConfig:
     def __post_init__(self) -> None:
         if self.normal_every < 1:
             raise ValueError(f"FitConfig.normal_every must be >= 1 (every n-th step), got {self.normal_every}")
-        if self.view_sampling not in ("random", "spread"):
-            raise ValueError(f"FitConfig.view_sampling must be 'random' or 'spread', got {self.view_sampling!r}")
         if self.sun_light and self.appearance != "decomposed":
             raise ValueError("FitConfig.sun_light needs the decomposed appearance (the key light multiplies its "
                              f"albedo), got appearance={self.appearance!r}")
@@ -253,9 +248,6 @@ class SceneFit:
         self.base_lrs = {g["name"]: g["lr"] for g in self.opt.param_groups}
         self.batches = TemporalBatches(self.n_frames, cfg.batch_frames, cfg.seed)
         self.view_gen = torch.Generator().manual_seed(cfg.seed + 1)
-        self.spread_views = (SpreadViews(self.train_views, cfg.views_per_frame, camera_centres(self.w2c).cpu(),
-                                         rig_up(self.w2c).cpu(), self.n_frames, cfg.seed)
-                             if cfg.view_sampling == "spread" else None)
         self.step_index = 0
         self.losses: list[float] = []
         self.step_seconds: list[float] = []
@@ -304,8 +296,7 @@ class SceneFit:
             posed = self.hands.posed(frames)
             leaves = {s: out.vertices.detach().requires_grad_(True) for s, out in posed.items()}
         for i, f in enumerate(frames):
-            views = (self.spread_views.take(f) if self.spread_views is not None
-                     else sample_views(self.train_views, cfg.views_per_frame, self.view_gen))
+            views = sample_views(self.train_views, cfg.views_per_frame, self.view_gen)
             frame_posed = None if posed is None else {s: replace(out, vertices=leaves[s][i:i + 1])
                                                       for s, out in posed.items()}
             rendered = render_frame(self.obj, self.background, f, self.w2c[views], self.K[views], self.width,
@@ -492,8 +483,6 @@ class SceneFit:
         return {"version": STATE_VERSION, "modules": {k: m.state_dict() for k, m in self.modules().items()},
                 "optimizer": self.opt.state_dict(), "base_lrs": dict(self.base_lrs),
                 "batches_position": self.batches.position, "view_rng": self.view_gen.get_state(),
-                "view_visits": (self.spread_views.visits.clone() if self.spread_views is not None
-                                else torch.zeros(0, dtype=torch.int64)),
                 "step": self.step_index, "losses": torch.tensor(self.losses, dtype=torch.float64),
                 "step_seconds": torch.tensor(self.step_seconds, dtype=torch.float64), "pruned": self.pruned,
                 "densified": self.densified, "mean_grad": self.mean_grad.clone(),
@@ -518,8 +507,6 @@ class SceneFit:
         self.base_lrs = dict(state["base_lrs"])
         self.batches.position = int(state["batches_position"])
         self.view_gen.set_state(state["view_rng"])
-        if self.spread_views is not None:
-            self.spread_views.visits = state["view_visits"].clone()
         self.step_index = int(state["step"])
         self.losses = state["losses"].tolist()
         self.step_seconds = state["step_seconds"].tolist()
