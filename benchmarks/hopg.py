@@ -269,9 +269,9 @@ def main() -> None:
             print(table)
             print(lpips_note)
             if not args.quick:
+                scene = f"{fit_capture}21 views (4 held out), 5 frames at 30 fps, 600 deg/s peak rotation, tile backend on CPU."
                 append_results("HOPG rigid fields: step time and synthetic fit (benchmarks/hopg.py)",
-                               table + f"\n\n{lpips_note}. {fit_capture}21 views (4 held out), 5 frames at 30 fps, "
-                               "600 deg/s peak rotation, tile backend on CPU.")
+                               table + "\n\n" + (f"{lpips_note}. " if lpips_note else "") + scene)
         if "job" in parts:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm), surface displacement (mm)",
