@@ -63,7 +63,8 @@ def time_full_step(problem: Problem, train: list[int], reps: int, learn_scales: 
     w2c, K = t(problem.world_to_cam), t(problem.K)
     bg = BackgroundField(camera_centres(w2c).mean(0), 10.0, 2000, learn_scales=learn_scales)
     light = SunLight(rig_up(w2c)) if sun else None
-    opt = build_optimizer({"object": obj, "background": bg, **({"sun": light} if light is not None else {})})
+    modules = {"object": obj, "background": bg} | ({"sun": light} if sun else {})
+    opt = build_optimizer(modules)
     target = t(problem.images) / 255.0
     H, W = target.shape[2:4]
     t0 = time.perf_counter()

@@ -99,4 +99,3 @@ def sample_views(views: list[int], count: int, generator: torch.Generator) -> li
         return list(views)
     idx = torch.randperm(len(views), generator=generator)[:count]
     return sorted(views[int(i)] for i in idx)
-

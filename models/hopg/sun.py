@@ -92,11 +92,11 @@ def light_visibility(splats: Splats, direction: Tensor) -> Tensor:
             verts, tris = surfel_squares(means[casters].numpy(), rot[casters].numpy(), scales[casters].numpy())
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(tris))
-            rays = o3d.core.Tensor(torch.cat([origins, l0.expand_as(origins)], dim=1).float().numpy())
+            rays = torch.cat([origins, l0.expand_as(origins)], dim=1).float().numpy()
             # Only the rays that meet a square need the list of what they cross (a fraction of
             # them, and the list is the expensive query); the rest see the light.
-            met = torch.from_numpy(scene.test_occlusions(rays).numpy()).nonzero()[:, 0]
-            found = scene.list_intersections(o3d.core.Tensor(rays.numpy()[met.numpy()]))
+            met = torch.from_numpy(scene.test_occlusions(o3d.core.Tensor(rays)).numpy()).nonzero()[:, 0]
+            found = scene.list_intersections(o3d.core.Tensor(rays[met.numpy()]))
             ray = met[torch.from_numpy(found["ray_ids"].numpy().astype(np.int64))]
             hit = casters[torch.from_numpy(found["primitive_ids"].numpy().astype(np.int64)) // 2]
             # (a ray exactly through a square's diagonal would count it twice: measure zero)
