@@ -16,10 +16,15 @@
    in place of Tet-ARAP (canonical hand volume kept, % of the GT shape's rest volume), and the
    job started from exact inputs (the profile's ceiling: how far poses drift from ground truth).
 
+4. ``--parts collision``: the offline collision phase alone on the job's start state of the seed-7
+   capture (perturbed hands 12 mm deep in the object): penetration, displacement and time for the
+   cpu profile's iterations before (60) and now (200), with and without the pull-back, and the
+   paper's 1000.
+
 ``--from-gt`` starts the fit at the GT poses (how far the model's own optimum lies from them) and
 ``--set KEY=VALUE`` overrides a FitConfig setting of the fit (a schedule variant, one command).
 
-Usage: python benchmarks/hopg.py [--parts step,fit,job] [--ablations] [--quick] [--steps 300] [--size 128]
+Usage: python benchmarks/hopg.py [--parts step,fit,job,collision] [--ablations] [--quick] [--steps 300] [--size 128]
        [--views-per-frame 4] [--points 3000] [--seed 17] [--from-gt] [--set KEY=VALUE ...] [--threads 1]
 Without ``--quick`` the tables are appended to benchmarks/RESULTS.md.
 """
@@ -195,10 +200,57 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
     return rows, note
 
 
+COLLISION_CASES = ((60, 0), (60, 6), (200, 6), (1000, 6))
+"""(iterations, pull-back bisections) of the collision part: the cpu profile before and now, and the paper's 1000."""
+
+
+def collision_rows(root: Path, quick: bool) -> tuple[list[list[str]], str]:
+    """The offline collision phase on the job's start state of a capture whose perturbed hands
+    penetrate deeply (seed 7: 12 mm), per (iterations, pull-back) case."""
+    from models.hand.collision import resolve_collisions
+    from storage.capture_store import CaptureStore
+    from tasks.hopg import PROFILES, build_fit, evenly_spaced_views
+    from tasks.hopg_inputs import GtNoise, inputs_from_gt_noise
+    from tasks.synth.capture import SynthConfig, write_synthetic_capture
+
+    views, frames = (9, 6) if quick else (21, 30)
+    capture = write_synthetic_capture(CaptureStore(root / "captures"),  # images play no part: 32 px
+                                      SynthConfig(views=views, frames=frames, size=32, hands=2, seed=7), "collide")
+    prof = PROFILES["cpu"]
+    held = evenly_spaced_views(capture.n_views, prof.held_out_views)
+    train = [v for v in range(capture.n_views) if v not in held]
+    fit = build_fit(inputs_from_gt_noise(capture, GtNoise(), prof.max_size, train), prof, 0, None, "decomposed",
+                    True, train)
+    poses = fit.obj.poses().detach().double()
+    rows, first = [], None
+    for iterations, pullback in COLLISION_CASES[:2] if quick else COLLISION_CASES:
+        t0 = time.perf_counter()
+        reports = []
+        for side in fit.hands.sides:
+            h = fit.hands.hands[side]
+            shown = torch.as_tensor(np.nonzero(fit.hand_present[side])[0])
+            with torch.no_grad():
+                pose, transl = h.pose(shown).detach(), h.transl(shown).detach()
+            reports.append(resolve_collisions(h.volumetric, h.volumetric.betas, pose, transl, fit.reference,
+                                              iterations=iterations, object_to_world=poses[shown].to(pose.dtype),
+                                              pullback_steps=pullback)[2])
+        seconds = time.perf_counter() - t0
+        first = first or seconds
+        rows.append([f"{iterations} iterations, {'pull-back' if pullback else 'no pull-back'}",
+                     f"{seconds:.1f} s ({seconds / first:.2f}x)", str(max(r.iterations for r in reports)),
+                     f"{max(r.max_penetration_before_mm for r in reports):.2f} -> "
+                     f"{max(r.max_penetration_after_mm for r in reports):.2f}",
+                     f"{np.mean([r.mean_displacement_mm for r in reports]):.2f}"])
+    rows.append(["target (issue 7)", "", "paper: 1000", "<= 1", "<= 3"])
+    note = (f"Seed-7 capture ({views} views x {frames} frames, two hands), `GtNoise()` inputs: the hands and object "
+            "poses the cpu-profile job starts from, against the GT object mesh; both hands, every frame that shows them.")
+    return rows, note
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
-    ap.add_argument("--parts", default="step,fit,job", help="comma-separated: step, fit, job")
+    ap.add_argument("--parts", default="step,fit,job", help="comma-separated: step, fit, job, collision")
     ap.add_argument("--ablations", action="store_true",
                     help="job without collisions, with the baseline colours and with surface ARAP")
     ap.add_argument("--only-ablations", action="store_true", help="with --ablations: skip the main job run")
@@ -273,6 +325,14 @@ def main() -> None:
                 scene = f"{fit_capture}21 views (4 held out), 5 frames at 30 fps, 600 deg/s peak rotation, tile backend on CPU."
                 append_results("HOPG rigid fields: step time and synthetic fit (benchmarks/hopg.py)",
                                table + "\n\n" + (f"{lpips_note}. " if lpips_note else "") + scene)
+        if "collision" in parts:
+            coll, note = collision_rows(Path(tmp) / "collision", args.quick)
+            table = markdown_table(["case", "time", "iterations run", "max penetration before -> after (mm)",
+                                    "mean displacement (mm)"], coll)
+            print(table)
+            print(note)
+            if not args.quick:
+                append_results("HOPG offline collision phase (benchmarks/hopg.py --parts collision)", table + "\n\n" + note)
         if "job" in parts:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm), surface displacement (mm)",

@@ -155,8 +155,11 @@ PROFILES = {
     # The key light with ray-cast shadows (models/hopg/sun.py), started from the rig's up 15.6 deg
     # off the capture's sun: 33.16 dB, object 0.66 deg / 0.72 mm, MPVPE 2.98 mm, albedo 20.15 dB
     # against 32.92, 0.72 / 0.77, 3.05, 19.41 without (ad-hoc runs, RESULTS.md 2026-12-21 15:40).
+    # 200 collision iterations (frames leave the loop once free): on the seed-7 job's start state
+    # the max penetration goes 12.4 -> 1.18 mm with 60 and -> 0.81 mm with 200 (RESULTS.md,
+    # 2026-12-21 21:30).
     "cpu": HopgProfile("cpu", steps=300, views_per_frame=3, pose_warmup_steps=60, pose_decay_after_warmup=True,
-                       coarse_to_fine_steps=300, normal_every=2, sun_light=True,
+                       coarse_to_fine_steps=300, normal_every=2, sun_light=True, collision_iterations=200,
                        learning_rates={"pose_rotation": 6e-3, "pose_translation": 9e-4,
                                        "hand_pose": 6e-3, "hand_transl": 9e-4}),
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,

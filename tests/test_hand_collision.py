@@ -126,6 +126,19 @@ def test_resolve_collisions_removes_5mm_penetration_with_small_displacement(hand
     assert float((verts - start).norm(dim=-1).mean()) * 1e3 == pytest.approx(report.mean_displacement_mm, abs=1e-3)
 
 
+def test_resolve_collisions_pulls_a_freed_hand_back_to_the_surface(hand):
+    """Adam's first free iterate overshoots; the pull-back keeps the hand free with less travel,
+    and a little less of the returned deltas penetrates again (it stopped near the surface)."""
+    sphere = ReferenceSurface.of(_sphere_under_index_tip(hand))
+    betas, pose, transl = torch.zeros(10), torch.zeros(16, 3), torch.zeros(3)
+    _, _, overshoot = resolve_collisions(hand, betas, pose, transl, sphere, iterations=60, pullback_steps=0)
+    new_pose, new_transl, report = resolve_collisions(hand, betas, pose, transl, sphere, iterations=60)
+    assert overshoot.max_penetration_after_mm == 0.0 and report.max_penetration_after_mm == 0.0
+    assert report.mean_displacement_mm < 0.95 * overshoot.mean_displacement_mm
+    shorter = hand(betas[None], (pose + 0.9 * (new_pose - pose))[None], (transl + 0.9 * (new_transl - transl))[None])
+    assert sphere.query(shorter.vertices[0]).max_depth > 0
+
+
 def test_resolve_collisions_removes_self_penetration(hand):
     pose = _index_into_middle()
     new_pose, _, report = resolve_collisions(hand, torch.zeros(10), pose, torch.zeros(3), None, iterations=40,

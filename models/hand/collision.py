@@ -200,11 +200,34 @@ class CollisionReport:
     seconds: float
 
 
+def _pull_back(evaluate, rows: np.ndarray, d_pose: Tensor, d_tr: Tensor, verts: Tensor, steps: int
+               ) -> tuple[Tensor, Tensor, Tensor]:
+    """Shorten each freed frame's deltas to the smallest fraction of them (bisection, ``steps``
+    halvings) that still leaves the hand free, with its vertices there.
+
+    Why: a frame stops at its first free iterate, which Adam's momentum carries past the surface;
+    along the line back to the start the hand stays free down to about where it left the object."""
+    lo, hi = np.zeros(len(rows)), np.ones(len(rows))  # the start penetrates, the deltas are free
+    with torch.no_grad():
+        for _ in range(steps):
+            mid = torch.as_tensor((lo + hi) / 2, dtype=d_pose.dtype)
+            _, _, depth, _, self_depth = evaluate(rows, d_pose * mid[:, None, None], d_tr * mid[:, None])
+            free = np.maximum(depth, self_depth) == 0
+            hi, lo = np.where(free, mid.numpy(), hi), np.where(free, lo, mid.numpy())
+        scale = torch.as_tensor(hi, dtype=d_pose.dtype)
+        d_pose, d_tr = d_pose * scale[:, None, None], d_tr * scale[:, None]
+        changed = hi < 1
+        if changed.any():
+            verts = verts.clone()
+            verts[torch.as_tensor(changed)] = evaluate(rows[changed], d_pose[changed], d_tr[changed])[0]
+    return d_pose, d_tr, verts
+
+
 def resolve_collisions(hand_model, betas: Tensor, pose: Tensor, transl: Tensor, reference_mesh,
                        iterations: int = 100, lr: float = 5e-3, prior_weight: float = 1e-2,
                        displacement_weight: float = 1.0, self_collision: bool = False,
-                       translation_scale: float = 0.1, object_to_world: Tensor | np.ndarray | None = None
-                       ) -> tuple[Tensor, Tensor, CollisionReport]:
+                       translation_scale: float = 0.1, object_to_world: Tensor | np.ndarray | None = None,
+                       pullback_steps: int = 6) -> tuple[Tensor, Tensor, CollisionReport]:
     """Push a hand out of a reference mesh by optimising pose deltas only (Adam), for one frame or B.
 
     hand_model: a :class:`~models.hand.model.HandModel` (or anything called the same way with
@@ -228,10 +251,12 @@ def resolve_collisions(hand_model, betas: Tensor, pose: Tensor, transl: Tensor, 
     The displacement term is what keeps the fix local: Adam's steps are about ``lr`` for every
     parameter whatever its gradient, so without it the global rotation and translation (which
     move all vertices) travel as far as the finger joint that actually needs to move. Frames
-    without any penetration at the start are left untouched, and the loop stops once every frame
-    is free. Per frame, the iterate with the smallest penetration (ties: the smallest prior) is
-    returned, so the result is never worse than the start. Returns (pose, transl, report) in the
-    shapes given; the report aggregates over frames (max depths, mean displacement).
+    without any penetration at the start are left untouched; a frame leaves the loop (and is no
+    longer evaluated) once it is free, and its deltas are then shortened by ``pullback_steps``
+    bisections to the smallest fraction that keeps it free (``_pull_back``). Per frame, the iterate
+    with the smallest penetration (ties: the smallest prior) is returned, so the result is never
+    worse than the start. Returns (pose, transl, report) in the shapes given; the report
+    aggregates over frames (max depths, mean displacement).
     """
     t0 = time.perf_counter()
     if reference_mesh is None and not self_collision:
@@ -252,39 +277,56 @@ def resolve_collisions(hand_model, betas: Tensor, pose: Tensor, transl: Tensor, 
     opt = torch.optim.Adam([d_pose, d_tr], lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - 0.9 * k / max(iterations, 1))
 
-    def evaluate() -> tuple[Tensor, Tensor, np.ndarray, np.ndarray, np.ndarray]:
-        verts = hand_model(b, p0 + d_pose, t_0 + d_tr * translation_scale).vertices  # [B, V, 3]
+    def evaluate(rows: np.ndarray, dp: Tensor | None = None, dtr: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor, np.ndarray, np.ndarray, np.ndarray]:
+        """Vertices, loss (mm^2) and max depth, penetrating count and self depth of frames ``rows``
+        at their deltas (default: the optimiser's)."""
+        r = torch.as_tensor(rows)
+        dp = d_pose[r] if dp is None else dp
+        dtr = d_tr[r] if dtr is None else dtr
+        verts = hand_model(b[r], p0[r] + dp, t_0[r] + dtr * translation_scale).vertices  # [R, V, 3]
         loss = verts.sum() * 0.0
-        depth, count, self_depth = np.zeros(B), np.zeros(B, np.int64), np.zeros(B)
+        n = len(rows)
+        depth, count, self_depth = np.zeros(n), np.zeros(n, np.int64), np.zeros(n)
         if reference is not None:
-            local = verts if object_to_world is None else (verts - T[:, None, :3, 3]) @ T[:, :3, :3]
+            local = verts if object_to_world is None else (verts - T[r][:, None, :3, 3]) @ T[r][:, :3, :3]
             query = reference.query(local.reshape(-1, 3))
             loss = loss + penetration_loss(local.reshape(-1, 3), query)
-            depth = query.depth.reshape(B, -1).max(1)
-            count = query.inside.reshape(B, -1).sum(1)
+            depth = query.depth.reshape(n, -1).max(1)
+            count = query.inside.reshape(n, -1).sum(1)
         if self_collision:
-            for f in range(B):
+            for i, f in enumerate(rows):
                 if check_self[f]:
-                    l_self, self_depth[f] = self_collision_loss(verts[f], labels, pairs)
+                    l_self, self_depth[i] = self_collision_loss(verts[i], labels, pairs)
                     loss = loss + l_self
         return verts, loss * 1e6, depth, count, self_depth  # m^2 -> mm^2
 
+    def prior_of(rows: np.ndarray, verts: Tensor) -> Tensor:
+        """Per frame of ``rows``: the L2 prior on the deltas + the mean squared displacement (mm^2)."""
+        r = torch.as_tensor(rows)
+        moved = ((verts - start[0][r]) * 1e3).pow(2).sum(-1).mean(-1)
+        return prior_weight * ((d_pose[r] ** 2).sum((1, 2)) + (d_tr[r] ** 2).sum(1)) + displacement_weight * moved
+
     check_self = np.ones(B, bool)
-    verts, pen, depth, count, self_depth = evaluate()
+    rows = np.arange(B)
+    verts, pen, depth, count, self_depth = evaluate(rows)
     start = (verts.detach().clone(), depth.copy(), count.copy(), self_depth.copy())
     check_self = self_depth > 0  # only frames that start self-penetrating are tested again
-    active = torch.as_tensor((depth > 0) | (self_depth > 0))
+    active_np = (depth > 0) | (self_depth > 0)
+    active = torch.as_tensor(active_np)
     best_score = np.stack([np.maximum(depth, self_depth), np.zeros(B)], 1)
     best_pose, best_tr = d_pose.detach().clone(), d_tr.detach().clone()
     best_verts, best_depth, best_count, best_self = verts.detach().clone(), depth.copy(), count.copy(), self_depth.copy()
     ran = 0
     for k in range(iterations):
-        if not bool(active.any()) or not (np.maximum(best_depth, best_self) > 0).any():
+        # Only frames still penetrating are evaluated: a free frame keeps its best iterate, and
+        # frames are independent problems (Adam is elementwise), so the rest's iterates are the same.
+        todo = active_np[rows] & (np.maximum(best_depth[rows], best_self[rows]) > 0)
+        if not todo.any():
             break
-        moved = ((verts - start[0]) * 1e3).pow(2).sum(-1).mean(-1)  # [B] mean squared displacement, mm^2
-        prior = prior_weight * ((d_pose ** 2).sum((1, 2)) + (d_tr ** 2).sum(1)) + displacement_weight * moved
+        prior = prior_of(rows, verts)
         opt.zero_grad()
-        (pen + prior.sum()).backward()
+        (pen + prior[torch.as_tensor(todo)].sum()).backward()
         with torch.no_grad():  # frames without penetration keep their start
             d_pose.grad[~active] = 0
             d_tr.grad[~active] = 0
@@ -294,16 +336,22 @@ def resolve_collisions(hand_model, betas: Tensor, pose: Tensor, transl: Tensor, 
         with torch.no_grad():
             d_pose[~active] = 0
             d_tr[~active] = 0
-        verts, pen, depth, count, self_depth = evaluate()
-        moved = ((verts.detach() - start[0]) * 1e3).pow(2).sum(-1).mean(-1)
-        prior_now = (prior_weight * ((d_pose ** 2).sum((1, 2)) + (d_tr ** 2).sum(1)) + displacement_weight * moved).detach()
+        rows = rows[todo]
+        verts, pen, depth, count, self_depth = evaluate(rows)
+        prior_now = prior_of(rows, verts.detach()).detach()
         score = np.stack([np.maximum(depth, self_depth), prior_now.cpu().double().numpy()], 1)
-        better = (score[:, 0] < best_score[:, 0]) | ((score[:, 0] == best_score[:, 0]) & (score[:, 1] < best_score[:, 1]))
+        better = (score[:, 0] < best_score[rows, 0]) | ((score[:, 0] == best_score[rows, 0])
+                                                       & (score[:, 1] < best_score[rows, 1]))
         if better.any():
-            m = torch.as_tensor(better)
-            best_score[better] = score[better]
-            best_pose[m], best_tr[m], best_verts[m] = d_pose.detach()[m], d_tr.detach()[m], verts.detach()[m]
-            best_depth[better], best_count[better], best_self[better] = depth[better], count[better], self_depth[better]
+            up = rows[better]
+            m = torch.as_tensor(up)
+            best_score[up] = score[better]
+            best_pose[m], best_tr[m], best_verts[m] = d_pose.detach()[m], d_tr.detach()[m], verts.detach()[better]
+            best_depth[up], best_count[up], best_self[up] = depth[better], count[better], self_depth[better]
+    freed = np.nonzero(active_np & (np.maximum(best_depth, best_self) == 0))[0]
+    if len(freed) and pullback_steps > 0:
+        best_pose[freed], best_tr[freed], best_verts[freed] = _pull_back(
+            evaluate, freed, best_pose[freed], best_tr[freed], best_verts[freed], pullback_steps)
     disp = (best_verts - start[0]).norm(dim=-1)
     report = CollisionReport(
         max_penetration_before_mm=float(start[1].max()) * 1e3, max_penetration_after_mm=float(best_depth.max()) * 1e3,
