@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,13 @@ from storage.settings import get_settings
 from tasks.landing import write_landing
 from tasks.synth.rig import ring_rig
 from tasks.synth.toy_scene import render_box_frames
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Silence Prefect's loggers before the interpreter exits: its ephemeral API server logs
+    "Stopping temporary server" from an atexit hook, after pytest has closed the captured stream
+    its console handler writes to, which printed a "--- Logging error ---" traceback."""
+    logging.getLogger("prefect").setLevel(logging.CRITICAL + 1)
 
 
 @pytest.fixture
