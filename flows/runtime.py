@@ -15,14 +15,26 @@ from typing import Any
 from storage.settings import Settings, get_settings
 
 
+# Prefect settings hostpg changes from Prefect's defaults. The ephemeral API server runs its database
+# migrations before it answers: 4-8 s on an idle machine, over 20 s (Prefect's default timeout) for a fresh
+# database on a loaded 2-core one.
+PREFECT_DEFAULTS = {
+    "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+    "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "120",
+}
+
+
 def configure(settings: Settings | None = None) -> Settings:
-    """Set the environment Prefect reads at import (API URL, home, quiet logs); returns settings."""
+    """Set the environment Prefect reads at import (API URL, home, quiet logs); returns settings.
+
+    Prefect reads these once, when it is first imported: a process that imported it earlier (a test
+    session collecting its modules) must set them before that, as tests/conftest.py does.
+    """
     settings = settings or get_settings()
     settings.home.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PREFECT_HOME", str(settings.home / "prefect"))
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    # the ephemeral API server starts in 4-8 s on an idle machine; a loaded one needs longer
-    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+    for name, value in PREFECT_DEFAULTS.items():
+        os.environ.setdefault(name, value)
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", settings.log_level)
     if settings.prefect_api_url:
         os.environ["PREFECT_API_URL"] = settings.prefect_api_url
@@ -62,4 +74,4 @@ def _ray_temp_dir(settings: Settings):
     return candidate
 
 
-__all__ = ["configure", "ray_init"]
+__all__ = ["PREFECT_DEFAULTS", "configure", "ray_init"]

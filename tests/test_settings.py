@@ -44,3 +44,18 @@ def test_auto_device_resolves_to_an_available_torch_device(home: Path) -> None:
     device = get_settings(device="auto").torch_device
     assert device == ("cuda" if torch.cuda.is_available() else "cpu")
     torch.zeros(1, device=device)
+
+
+def test_prefect_in_the_test_process_reads_hostpg_defaults() -> None:
+    """Prefect reads its settings once, at first import (test collection); conftest sets ours before. Without
+    that the demo test's ephemeral server got Prefect's 20 s start timeout and failed on a loaded machine."""
+    import os
+
+    from prefect.settings import get_current_settings
+
+    from flows.runtime import PREFECT_DEFAULTS
+
+    current = get_current_settings()
+    timeout = PREFECT_DEFAULTS["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"]
+    assert current.server.ephemeral.startup_timeout_seconds == int(timeout)
+    assert str(current.home) == os.environ["PREFECT_HOME"]
