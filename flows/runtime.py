@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+from pathlib import Path
 from typing import Any
 
 from storage.settings import Settings, get_settings
@@ -24,6 +25,13 @@ PREFECT_DEFAULTS = {
 }
 
 
+def set_prefect_environment(prefect_home: Path) -> None:
+    """Prefect's home and ``PREFECT_DEFAULTS``, unless the environment already names them."""
+    os.environ.setdefault("PREFECT_HOME", str(prefect_home))
+    for name, value in PREFECT_DEFAULTS.items():
+        os.environ.setdefault(name, value)
+
+
 def configure(settings: Settings | None = None) -> Settings:
     """Set the environment Prefect reads at import (API URL, home, quiet logs); returns settings.
 
@@ -32,9 +40,7 @@ def configure(settings: Settings | None = None) -> Settings:
     """
     settings = settings or get_settings()
     settings.home.mkdir(parents=True, exist_ok=True)
-    os.environ.setdefault("PREFECT_HOME", str(settings.home / "prefect"))
-    for name, value in PREFECT_DEFAULTS.items():
-        os.environ.setdefault(name, value)
+    set_prefect_environment(settings.home / "prefect")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", settings.log_level)
     if settings.prefect_api_url:
         os.environ["PREFECT_API_URL"] = settings.prefect_api_url
@@ -65,7 +71,6 @@ def ray_init(settings: Settings, num_cpus: int | None = None) -> Any:
 def _ray_temp_dir(settings: Settings):
     # Ray's socket paths must stay under 107 bytes, so a deep HOSTPG_HOME cannot hold them.
     import tempfile
-    from pathlib import Path
 
     candidate = settings.home / "ray"
     if len(str(candidate)) > 40:
@@ -74,4 +79,4 @@ def _ray_temp_dir(settings: Settings):
     return candidate
 
 
-__all__ = ["PREFECT_DEFAULTS", "configure", "ray_init"]
+__all__ = ["PREFECT_DEFAULTS", "configure", "ray_init", "set_prefect_environment"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import atexit
 import logging
-import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -12,16 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.runtime import PREFECT_DEFAULTS
+from flows.runtime import set_prefect_environment
 
 # Before any test module imports Prefect (collection does), which reads its settings once: without this the
 # in-process ephemeral server got Prefect's 20 s start timeout, and a fresh database's migrations on a
 # loaded CI machine took longer. One Prefect home for the session, outside the users' homes.
 _PREFECT_HOME = tempfile.mkdtemp(prefix="hostpg-tests-prefect-")
 atexit.register(shutil.rmtree, _PREFECT_HOME, ignore_errors=True)  # runs after Prefect's own atexit hooks
-os.environ.setdefault("PREFECT_HOME", _PREFECT_HOME)
-for _name, _value in PREFECT_DEFAULTS.items():
-    os.environ.setdefault(_name, _value)
+set_prefect_environment(Path(_PREFECT_HOME))
 
 from storage.cameras import CameraRig  # noqa: E402
 from storage.settings import get_settings  # noqa: E402

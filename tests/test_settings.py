@@ -1,3 +1,4 @@
+import os
 from pathlib import Path
 
 import pytest
@@ -49,8 +50,6 @@ def test_auto_device_resolves_to_an_available_torch_device(home: Path) -> None:
 def test_prefect_in_the_test_process_reads_hostpg_defaults() -> None:
     """Prefect reads its settings once, at first import (test collection); conftest sets ours before. Without
     that the demo test's ephemeral server got Prefect's 20 s start timeout and failed on a loaded machine."""
-    import os
-
     from prefect.settings import get_current_settings
 
     from flows.runtime import PREFECT_DEFAULTS
