@@ -15,6 +15,8 @@
    collision phase (penetration), with the baseline colour model (albedo) and with surface ARAP
    in place of Tet-ARAP (canonical hand volume kept, % of the GT shape's rest volume), and the
    job started from exact inputs (the profile's ceiling: how far poses drift from ground truth).
+   The object's rotation error is also split into the turn about its near-symmetry axis (where it
+   has one: ``models.hopg.evaluate.near_symmetry_axis``) and the rest.
 
 4. ``--parts collision``: the offline collision phase alone on the job's start state of the seed-7
    capture (perturbed hands 12 mm deep in the object): penetration, displacement and time for the
@@ -26,6 +28,7 @@
 
 Usage: python benchmarks/hopg.py [--parts step,fit,job,collision] [--ablations] [--quick] [--steps 300] [--size 128]
        [--views-per-frame 4] [--points 3000] [--seed 17] [--from-gt] [--set KEY=VALUE ...] [--threads 1]
+       [--job-seed 5] [--job-object random|box|mug|blob|tool|torus|...]
 Without ``--quick`` the tables are appended to benchmarks/RESULTS.md.
 """
 
@@ -157,8 +160,9 @@ JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < be
 
 
 def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
-             only: str | None = None) -> tuple[list[list[str]], str]:
-    """Run the cpu-profile job (and its ablations) on a synthetic capture with two hands."""
+             only: str | None = None, seed: int = 5, obj: str = "random") -> tuple[list[list[str]], str]:
+    """Run the cpu-profile job (and its ablations) on a synthetic capture with two hands
+    (seed 5's object is a torus; ``obj`` picks another)."""
     from storage.asset_store import AssetStore
     from storage.capture_store import CaptureStore
     from tasks.hopg import PROFILES, run_hopg
@@ -167,7 +171,7 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
 
     captures, assets = CaptureStore(root / "captures"), AssetStore(root / "assets")
     views, frames, size = (9, 6, 48) if quick else (21, 30, 128)
-    write_synthetic_capture(captures, SynthConfig(views=views, frames=frames, size=size, hands=2, seed=5), "job")
+    write_synthetic_capture(captures, SynthConfig(views=views, frames=frames, size=size, hands=2, seed=seed, object=obj), "job")
     profile = replace(PROFILES["cpu"], steps=4) if quick else PROFILES["cpu"]
     cases = [] if skip_main else [("HOPG job, cpu profile", {})]
     if ablations:
@@ -187,17 +191,23 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
             shutil.copyfile(m["preview_png"], Path(__file__).resolve().parents[1] / "docs" / "hopg_job.png")
         rows.append([label, f"{wall:.0f} s", f"{m['seconds_per_step']:.2f} s ({m['seconds_per_step'] / 0.6:.1f}x the paper's 0.6 s)",
                      f"{m['heldout_psnr_db']:.2f}", f"{m['object_rotation_err_deg_after']:.2f} / {m['object_translation_err_mm_after']:.2f}, "
-                     f"{m.get('object_surface_displacement_mm_after', float('nan')):.2f}",
+                     f"{m.get('object_surface_displacement_mm_after', float('nan')):.2f}", symmetry_split(m),
                      f"{m['hand_mpvpe_mm_before']:.2f} -> {m['hand_mpvpe_mm_after']:.2f}", f"{m.get('max_penetration_mm', float('nan')):.2f}",
                      f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}",
                      f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}",
                      format_regions({r: {"psnr_db": m[f"heldout_psnr_db_{r}"], "error_share": m[f"heldout_error_share_{r}"]}
                                      for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m})])
-    rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1 (no target)", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
+    rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1 (no target)", "", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
                  "tet closer to 100 than surface", ""])
-    note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed 5; 4 held-out views; "
+    note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed {seed}, object {obj}; 4 held-out views; "
             f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
     return rows, note
+
+
+def symmetry_split(m: dict) -> str:
+    """``about / off`` the object's near-symmetry axis (median degrees), or "none" without one."""
+    about = m.get("object_rotation_err_deg_after_about_symmetry_axis")
+    return "none" if about is None else f"{about:.2f} / {m['object_rotation_err_deg_after_off_symmetry_axis']:.2f}"
 
 
 COLLISION_CASES = ((60, 0), (60, 6), (200, 6), (1000, 6))
@@ -256,6 +266,8 @@ def main() -> None:
     ap.add_argument("--only-ablations", action="store_true", help="with --ablations: skip the main job run")
     ap.add_argument("--only", help="with --parts job: only the cases whose label contains this text, "
                     "e.g. 'surface ARAP' or 'cpu profile'")
+    ap.add_argument("--job-seed", type=int, default=5, help="seed of the job's synthetic capture (5: a torus)")
+    ap.add_argument("--job-object", default="random", help="the job capture's object (random: the seed's choice)")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--views-per-frame", type=int, default=4)
@@ -334,8 +346,10 @@ def main() -> None:
             if not args.quick:
                 append_results("HOPG offline collision phase (benchmarks/hopg.py --parts collision)", table + "\n\n" + note)
         if "job" in parts:
-            job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only)
+            job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only,
+                                 args.job_seed, args.job_object)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm), surface displacement (mm)",
+                      "object rot about / off its symmetry axis (deg)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
                       "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)",
                       "held-out PSNR by region, dB (share of the error)"]

@@ -430,7 +430,7 @@ def _hand_vertices(side: str, pose: np.ndarray, transl: np.ndarray, betas: np.nd
 @torch.no_grad()
 def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: list[int]) -> dict[str, float]:
     """Object pose errors before/after, hand MPVPE before/after, albedo PSNR (held-out views)."""
-    from models.hopg.evaluate import pose_errors, surface_displacement_mm
+    from models.hopg.evaluate import near_symmetry_axis, pose_errors, rotation_error_about_axis, surface_displacement_mm
     from tasks.gt_predictions import align_to_first_frame
     from tasks.hopg_inputs import gt_hands
 
@@ -442,12 +442,17 @@ def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, he
     if inputs.source == "track":  # tracking's canonical frame is the first frame's (R_0 = I)
         points = points @ gt_poses[0, :3, :3].T
         gt_poses = align_to_first_frame(gt_poses)
+    axis = near_symmetry_axis(surface.vertices, surface.faces, points)
     out: dict[str, float] = {}
     for label, poses in (("before", inputs.object_poses), ("after", fit.obj.poses().double().cpu().numpy())):
         rot, trans = pose_errors(poses, gt_poses)
         out[f"object_rotation_err_deg_{label}"] = float(np.median(rot))
         out[f"object_translation_err_mm_{label}"] = float(np.median(trans))
         out[f"object_surface_displacement_mm_{label}"] = float(np.median(surface_displacement_mm(poses, gt_poses, points)))
+        if axis is not None:  # a body of revolution (nearly): its turn about the axis apart from the rest
+            twist, swing = rotation_error_about_axis(poses, gt_poses, axis)
+            out[f"object_rotation_err_deg_{label}_about_symmetry_axis"] = float(np.median(twist))
+            out[f"object_rotation_err_deg_{label}_off_symmetry_axis"] = float(np.median(swing))
     if fit.hands is not None:
         truth, present = gt_hands(capture)
         refined = fit.hands.vertices()

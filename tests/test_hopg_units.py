@@ -249,6 +249,44 @@ def test_surface_displacement_of_a_rod_is_its_shift_and_small_for_a_roll() -> No
     assert pitch > 5 * roll
 
 
+def test_near_symmetry_axis_finds_the_axis_of_revolution_and_none_for_a_box() -> None:
+    import trimesh
+
+    from models.hopg.evaluate import near_symmetry_axis
+
+    def axis_of(mesh: trimesh.Trimesh) -> np.ndarray | None:
+        return near_symmetry_axis(mesh.vertices, mesh.faces, trimesh.sample.sample_surface(mesh, 4000, seed=0)[0])
+
+    tilt = so3_exp(torch.tensor([0.3, -0.2, 0.5], dtype=F64)).numpy()
+    torus = trimesh.creation.torus(0.04, 0.01)
+    torus.vertices = torus.vertices @ tilt.T  # axis: z turned by tilt
+    assert abs(axis_of(torus) @ tilt[:, 2]) > 0.999
+    assert abs(axis_of(trimesh.creation.cylinder(radius=0.007, height=0.13))[2]) > 0.999
+    assert axis_of(trimesh.creation.box([0.04, 0.07, 0.11])) is None  # every turn moves faces off themselves
+    # A thin square plate turned about its normal slides its faces in their plane: only the outline moves.
+    assert abs(axis_of(trimesh.creation.box([0.004, 0.1, 0.104]))[0]) > 0.999
+
+
+def test_rotation_error_about_axis_splits_twist_and_swing() -> None:
+    from models.hopg.evaluate import rotation_error_about_axis
+
+    rng = np.random.default_rng(1)
+    truth = se3_exp(torch.as_tensor(rng.normal(size=(6, 6)), dtype=F64)).numpy()
+    axis = np.array([1.0, 2.0, -2.0]) / 3
+    side = np.cross(axis, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)  # perpendicular to the axis
+    twists, swings = np.radians([0.0, 0.4, 1.0, 0.0, 2.0, 30.0]), np.radians([0.0, 0.0, 0.0, 0.7, 1.5, 10.0])
+    err = np.stack([so3_exp(torch.as_tensor(s * side, dtype=F64)).numpy() @ so3_exp(torch.as_tensor(t * axis, dtype=F64)).numpy()
+                    for t, s in zip(twists, swings)])  # swing after twist, object frame
+    estimated = truth.copy()
+    estimated[:, :3, :3] = truth[:, :3, :3] @ err
+    twist, swing = rotation_error_about_axis(estimated, truth, axis)
+    np.testing.assert_allclose(twist, np.degrees(twists), atol=1e-6)
+    np.testing.assert_allclose(swing, np.degrees(swings), atol=1e-6)
+    total, _ = pose_errors(estimated, truth)
+    assert np.all(total <= twist + swing + 1e-9) and np.all(total >= np.maximum(twist, swing) - 1e-9)
+
+
 def test_common_pose_offset_recovers_a_shared_offset_and_leaves_the_rest() -> None:
     rng = np.random.default_rng(0)
     truth = se3_exp(torch.as_tensor(rng.normal(size=(8, 6)), dtype=F64)).numpy()

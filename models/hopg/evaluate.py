@@ -41,6 +41,73 @@ def surface_displacement_mm(estimated: np.ndarray, truth: np.ndarray, points: np
     return 1000 * np.linalg.norm(delta, axis=-1).mean(1)
 
 
+def near_symmetry_axis(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, turn_deg: float = 5.0,
+                       tolerance: float = 0.1) -> np.ndarray | None:
+    """The axis an object is (nearly) a body of revolution about, or None.
+
+    Each principal axis of the surface samples is tried: turn the samples by ``turn_deg`` about it
+    and compare their mean distance from the surface with the mean distance they moved. About a
+    symmetry axis the turned samples stay on the surface (ratio ~0); about a generic axis they
+    leave it (0.25-0.6 for the synthetic objects). Below ``tolerance`` the silhouette hardly
+    changes with the turn, so its angle rests on the texture alone: a torus's or bottle's axis
+    (0.01), a thin tool's length (0.04), a mug's height (0.07, the handle being small), and a thin
+    plate's normal (only its outline moves).
+
+    Args:
+        vertices, faces: The object's surface, object frame. [V, 3], [T, 3]
+        points: Area-uniform samples of it. [P, 3]
+    Returns:
+        The unit axis in the object frame [3], or None for an object without one.
+    """
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    p = np.asarray(points, np.float64)
+    centre = p.mean(0)
+    _, axes = np.linalg.eigh(np.cov((p - centre).T))
+    best, best_ratio = None, tolerance
+    for axis in axes.T:
+        turned = (p - centre) @ Rotation.from_rotvec(np.radians(turn_deg) * axis).as_matrix().T + centre
+        off = scene.compute_distance(o3d.core.Tensor(turned.astype(np.float32))).numpy().mean()
+        ratio = off / np.linalg.norm(turned - p, axis=1).mean()
+        if ratio < best_ratio:
+            best, best_ratio = axis, ratio
+    return best
+
+
+def rotation_error_about_axis(estimated: np.ndarray, truth: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame swing-twist split (degrees) of the error rotation ``R_truth^T R_est`` (object frame):
+    the twist about ``axis`` and the swing off it, so that an object's turn about its symmetry axis
+    can be told from the rest.
+
+    Args:
+        estimated, truth: object_to_world poses. [F, 4, 4]
+        axis: Unit axis in the object frame. [3]
+    Returns:
+        |twist| and swing angle per frame. [F], [F]
+    """
+    rel = np.einsum("fji,fjk->fik", truth[:, :3, :3], estimated[:, :3, :3])
+    q = _quaternion_wxyz(rel)
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    along = q[:, 1:] @ a
+    twist = 2 * np.arctan2(np.abs(along), np.abs(q[:, 0]))
+    # q = swing * twist: cos(swing/2) = sqrt(w^2 + along^2), sin(swing/2) = |q's vector part off the axis|
+    off = np.linalg.norm(q[:, 1:] - along[:, None] * a, axis=1)
+    swing = 2 * np.arctan2(off, np.sqrt(q[:, 0] ** 2 + along ** 2))
+    return np.degrees(twist), np.degrees(swing)
+
+
+def _quaternion_wxyz(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions of rotation matrices (the sign with w >= 0). [F, 3, 3] -> [F, 4]"""
+    from scipy.spatial.transform import Rotation
+
+    xyzw = Rotation.from_matrix(R).as_quat()
+    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
+    return q * np.where(q[:, :1] < 0, -1.0, 1.0)
+
+
 def common_pose_offset(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """The one rigid offset G (object frame) with ``estimated_f ~ truth_f @ G`` for all frames.
 
