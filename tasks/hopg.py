@@ -439,10 +439,11 @@ def ground_truth_metrics(fit: SceneFit, inputs: HopgInputs, capture: Capture, he
     surface = trimesh.Trimesh(np.asarray(gt["object_mesh/vertices"][:], np.float64),
                               np.asarray(gt["object_mesh/faces"][:]), process=False)
     points = trimesh.sample.sample_surface(surface, 4000, seed=0)[0]
+    axis = near_symmetry_axis(surface.vertices, surface.faces, points)  # GT object frame, like the mesh
     if inputs.source == "track":  # tracking's canonical frame is the first frame's (R_0 = I)
         points = points @ gt_poses[0, :3, :3].T
+        axis = None if axis is None else gt_poses[0, :3, :3] @ axis
         gt_poses = align_to_first_frame(gt_poses)
-    axis = near_symmetry_axis(surface.vertices, surface.faces, points)
     out: dict[str, float] = {}
     for label, poses in (("before", inputs.object_poses), ("after", fit.obj.poses().double().cpu().numpy())):
         rot, trans = pose_errors(poses, gt_poses)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 from torch import Tensor
 
 from .fields import BackgroundField, ObjectField
@@ -60,7 +61,6 @@ def near_symmetry_axis(vertices: np.ndarray, faces: np.ndarray, points: np.ndarr
         The unit axis in the object frame [3], or None for an object without one.
     """
     import open3d as o3d
-    from scipy.spatial.transform import Rotation
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
@@ -89,23 +89,15 @@ def rotation_error_about_axis(estimated: np.ndarray, truth: np.ndarray, axis: np
         |twist| and swing angle per frame. [F], [F]
     """
     rel = np.einsum("fji,fjk->fik", truth[:, :3, :3], estimated[:, :3, :3])
-    q = _quaternion_wxyz(rel)
+    xyzw = Rotation.from_matrix(rel).as_quat()  # the quaternion's sign drops out of both angles
+    w, v = xyzw[:, 3], xyzw[:, :3]
     a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    along = q[:, 1:] @ a
-    twist = 2 * np.arctan2(np.abs(along), np.abs(q[:, 0]))
+    along = v @ a
+    twist = 2 * np.arctan2(np.abs(along), np.abs(w))
     # q = swing * twist: cos(swing/2) = sqrt(w^2 + along^2), sin(swing/2) = |q's vector part off the axis|
-    off = np.linalg.norm(q[:, 1:] - along[:, None] * a, axis=1)
-    swing = 2 * np.arctan2(off, np.sqrt(q[:, 0] ** 2 + along ** 2))
+    off = np.linalg.norm(v - along[:, None] * a, axis=1)
+    swing = 2 * np.arctan2(off, np.sqrt(w ** 2 + along ** 2))
     return np.degrees(twist), np.degrees(swing)
-
-
-def _quaternion_wxyz(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions of rotation matrices (the sign with w >= 0). [F, 3, 3] -> [F, 4]"""
-    from scipy.spatial.transform import Rotation
-
-    xyzw = Rotation.from_matrix(R).as_quat()
-    q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
-    return q * np.where(q[:, :1] < 0, -1.0, 1.0)
 
 
 def common_pose_offset(estimated: np.ndarray, truth: np.ndarray) -> np.ndarray:
