@@ -80,20 +80,31 @@ def validation_chunks(captures: list[CaptureTensors], frames: int, views: int = 
 
 
 def make_validator(chunks, device: torch.device):
-    """validate(model) -> mean unweighted loss terms over the fixed chunks."""
+    """validate(model) -> mean unweighted loss terms over the fixed chunks, and the per-class mask
+    IoU (pixels pooled over the chunks): a total loss can fall while the rare object class is
+    never predicted, the IoU cannot."""
     criterion = HOSTLoss().to(device)
     keys = ("total", "depth_reg", "point_reg", "mask", "obj_rot", "obj_trans", "hand_vert")
+    class_names = {1: "left", 2: "right", 3: "object"}
 
     @torch.no_grad()
     def validate(model: HOST) -> dict[str, float]:
         sums = dict.fromkeys(keys, 0.0)
+        inter, union = dict.fromkeys(class_names, 0), dict.fromkeys(class_names, 0)
         for chunk in chunks:
             batch = chunk.to(device)
-            loss = criterion(model(**batch.inputs()), batch.targets)
+            out = model(**batch.inputs())
+            loss = criterion(out, batch.targets)
             sums["total"] += float(loss.total)
             for k in keys[1:]:
                 sums[k] += float(loss.terms[k])
-        return {k: v / len(chunks) for k, v in sums.items()}
+            pred, true = out.seg_logits.argmax(dim=3), batch.targets.masks
+            for c in class_names:
+                inter[c] += int(((pred == c) & (true == c)).sum())
+                union[c] += int(((pred == c) | (true == c)).sum())
+        metrics = {k: v / len(chunks) for k, v in sums.items()}
+        metrics.update({f"iou_{name}": inter[c] / max(union[c], 1) for c, name in class_names.items()})
+        return metrics
 
     return validate
 

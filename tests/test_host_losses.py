@@ -66,7 +66,11 @@ def test_depth_zero_is_ignored_and_total_uses_paper_weights() -> None:
     expected = 0.5 * a.terms["depth"] + 0.5 * a.terms["point"] + 1.0 * a.terms["mask"] + 1.0 * a.terms["obj"]
     torch.testing.assert_close(a.total, expected)
     # Uniform logits: cross-entropy is log 4 on every pixel.
-    assert math.isclose(a.terms["mask"].item(), math.log(4), rel_tol=1e-6)
+    assert math.isclose(a.terms["mask_ce"].item(), math.log(4), rel_tol=1e-6)
+    # Soft Dice of each foreground class: 1 labelled pixel of 4 in each of 2 frames, probability 1/4
+    # everywhere: intersection 0.5, sums 2 + 2, (2 * 0.5 + 1) / (4 + 1) = 0.4.
+    assert math.isclose(a.terms["mask_dice"].item(), 0.6, rel_tol=1e-6)
+    assert math.isclose(a.terms["mask"].item(), math.log(4) + 0.6, rel_tol=1e-6)
 
 
 def test_mask_cross_entropy_by_hand() -> None:
@@ -74,7 +78,7 @@ def test_mask_cross_entropy_by_hand() -> None:
     got = HOSTLoss(hands=HANDS)(output(F=1, H=1, W=1, seg_logits=logits),
                                 HOSTTargets(masks=torch.full((1, 1, 1, 1, 1), 3)))
     expected = -math.log(math.e / (math.e**2 + 2 + math.e))
-    assert math.isclose(got.terms["mask"].item(), expected, rel_tol=1e-6)
+    assert math.isclose(got.terms["mask_ce"].item(), expected, rel_tol=1e-6)
 
 
 def test_mask_class_weights_make_the_rare_class_count_more() -> None:
@@ -85,7 +89,7 @@ def test_mask_class_weights_make_the_rare_class_count_more() -> None:
     nll_obj = -math.log(1 / (math.e**2 + 3))
     for weights in [(1.0, 1.0, 1.0, 1.0), (1.0, 2.0, 2.0, 5.0)]:
         loss = HOSTLoss(LossWeights(mask_class_weights=weights), hands=HANDS)
-        got = loss(output(F=1, H=1, W=2, seg_logits=logits), HOSTTargets(masks=masks)).terms["mask"].item()
+        got = loss(output(F=1, H=1, W=2, seg_logits=logits), HOSTTargets(masks=masks)).terms["mask_ce"].item()
         expected = (weights[0] * nll_bg + weights[3] * nll_obj) / (weights[0] + weights[3])
         assert math.isclose(got, expected, rel_tol=1e-6)
 
@@ -212,3 +216,20 @@ def test_class_centroids_by_hand() -> None:
     torch.testing.assert_close(got[1], torch.tensor([0.0, 2, 0], dtype=torch.float64))
     scene = points[0, 0].reshape(-1, 3).mean(0)
     torch.testing.assert_close(class_centroids(points, logits, prior_pixels=1.0)[0, 0, 2], scene)
+
+
+def test_soft_dice_is_zero_for_a_perfect_guess_and_counts_a_rare_class_fully() -> None:
+    from models.host.losses import soft_dice_loss
+
+    labels = torch.zeros(1, 16, 16, dtype=torch.long)
+    labels[0, 3:5, 3:5] = 3  # a rare object: 4 of 256 pixels
+    labels[0, 8:, :] = 1
+    labels[0, :8, 8:] = 2
+    perfect = torch.nn.functional.one_hot(labels, 4).permute(0, 3, 1, 2).float() * 40.0
+    assert soft_dice_loss(perfect, labels).item() < 1e-3
+    blind = perfect.clone()
+    blind[:, 3] = -40.0  # never predicts the object: its pixels go to the background
+    blind[0, 0, 3:5, 3:5] = 40.0
+    # The object's Dice is 1 / (4 + 1) (smooth 1 over its 4 pixels): loss (1 - 0.2) / 3, a quarter of
+    # the total though the object is 1.6 % of the pixels.
+    assert math.isclose(soft_dice_loss(blind, labels).item(), 0.8 / 3, rel_tol=1e-4)

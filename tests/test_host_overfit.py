@@ -45,11 +45,13 @@ def _chunk(tmp: Path) -> tuple[dict[str, torch.Tensor], HOSTTargets]:
 
 
 def _fit(loss: LossOutput) -> float:
-    """The non-negative part of the objective (the confidence term -alpha log c can go below 0)."""
+    """The non-negative part of the objective (the confidence term -alpha log c can go below 0), with
+    the mask's cross-entropy (its soft Dice, bounded by 1 and trained alongside, is not a 10x measure
+    for a 32 px model whose smallest class is a few pixels)."""
     t = loss.terms
     t = {k: v.detach() for k, v in t.items()}
     return float(0.5 * (t["depth_reg"] + t["depth_grad"]) + 0.5 * (t["point_reg"] + t["point_grad"])
-                 + t["mask"] + t["obj"] + t["hand"])
+                 + t["mask_ce"] + t["obj"] + t["hand"])
 
 
 def test_tiny_overfits_one_synthetic_chunk_10x_within_the_step_budget(tmp_path: Path) -> None:

@@ -84,8 +84,8 @@ def test_paper_structure_runs_at_reduced_width() -> None:
 
 
 def test_config_overrides_and_json_round_trip() -> None:
-    cfg = host_config("tiny", image_size=56, attention="global")
-    assert cfg.image_size == 56 and cfg.width == host_config("tiny").width
+    cfg = host_config("tiny", image_size=60, attention="global")
+    assert cfg.image_size == 60 and cfg.width == host_config("tiny").width
     assert HOSTConfig.from_json(cfg.to_json()) == cfg
     with pytest.raises(TypeError, match="no field"):
         host_config("tiny", widht=3)

@@ -54,6 +54,9 @@ class HOSTConfig:
     dpt_shared: bool = False
     """One DPT decoder for depth, points and segmentation (a third of the cost) instead of VGGT's
     one per output; VGGT weights load only into separate heads."""
+    dpt_image_skip: int = 0
+    """Channels of a two-convolution path from the input image to each DPT decoder's last map
+    (0 = none, as VGGT); gives masks and depth edges finer than a patch (heads/dpt.py ImageSkip)."""
     dpt_chunk_images: int = 8
     """Images decoded at once by each DPT head (bounds activation memory at inference)."""
     patch_embed: PatchEmbedKind = "dinov2"
@@ -158,12 +161,13 @@ PRESETS: dict[str, HOSTConfig] = {
     # DINOv2 ViT-L/14 (4 registers), C = 1024, 12 blocks, DPT taps {2, 5, 8, 11}; block internals
     # as VGGT-1B so that its weights map one to one.
     "paper": HOSTConfig(),
-    # Trains on 2 CPU cores (benchmarks/host.py): 64 px, patch 8 (8 x 8 tokens per image), conv
-    # patch embed, C = 128, 4 blocks, one shared DPT decoder; ~4.8 M parameters (a 19 MB
-    # checkpoint), about 1 s per training step at V = 4, F = 5. The 112 px / C = 192 / 6-block
-    # version took 4.4 s per step, too slow for thousands of steps here.
+    # Trains on 2 CPU cores (benchmarks/host.py): 96 px, patch 12 (8 x 8 tokens per image), conv
+    # patch embed, C = 128, 4 blocks, one shared DPT decoder with a full-resolution image skip;
+    # ~4.8 M parameters (a 19 MB checkpoint), about 1.7 s per training step at V = 4, F = 5 on one
+    # core. The tokens cost what the 64 px / patch 8 model's did; the masks come out at 96 px, the
+    # batch captures' own resolution. The 112 px / C = 192 / 6-block version took 4.4 s per step.
     "tiny": HOSTConfig(
-        image_size=64, patch_size=8, width=128, heads=2, depth=4, dpt_taps=(0, 1, 2, 3),
+        image_size=96, patch_size=12, dpt_image_skip=16, width=128, heads=2, depth=4, dpt_taps=(0, 1, 2, 3),
         dpt_features=48, dpt_out_channels=(24, 48, 96, 96), dpt_shared=True, dpt_chunk_images=64,
         patch_embed="conv", freeze_patch_embed=False, pose_dim=128, pose_trunk_depth=1,
         pose_trunk_heads=4, layerscale_init=0.1, translation_anchor="points",

@@ -8,7 +8,8 @@ weights (0.5, 0.5, 1, 1, 1); inside L_obj and L_hand l_trans = l_vert = 5, all o
   L_grad averages over ``grad_scales`` scales (stride 2^s) the sum of |Delta_x (pred - gt)|_1 and
   |Delta_y (pred - gt)|_1 over neighbour pairs that are both valid, divided by the valid pixels.
   Depth 0 means no depth; points are valid where depth is (or where ``points_valid`` says).
-* Mask: 4-class cross-entropy (255 = unlabelled, ignored).
+* Mask: class-weighted 4-class cross-entropy plus soft Dice of the three foreground classes
+  (255 = unlabelled, ignored).
 * Rotations: geodesic arccos((tr(R_pred R_gt^T) - 1) / 2); translations, shapes and vertices:
   Euclidean norms ||.||_2 (per vector, per vertex), averaged.
 * Object: translation absolute in world; rotation relative to the chunk's first frame in the
@@ -42,6 +43,10 @@ class LossWeights:
     mask_class_weights: tuple[float, ...] = (1.0, 2.0, 2.0, 5.0)
     """Cross-entropy weight per class (bg, left, right, object): the object covers 1-5 % of the
     pixels, and with equal weights a small model never predicts it (shipped tiny model: IoU 0)."""
+    mask_dice: float = 1.0
+    """Weight of the soft Dice loss of the foreground classes (left, right, object), added to the
+    cross-entropy: Dice scores each class by its overlap whatever its pixel share, so a class of
+    2 % of the pixels weighs as much as the background."""
     obj: float = 1.0
     hand: float = 1.0
     trans: float = 5.0
@@ -85,6 +90,24 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of x over mask (same shape); 0 (still in the graph) when the mask is empty."""
     m = mask.to(x.dtype)
     return (x * m).sum() / m.sum().clamp_min(1.0)
+
+
+def soft_dice_loss(logits: torch.Tensor, labels: torch.Tensor, classes: tuple[int, ...] = (1, 2, 3),
+                   ignore_index: int = 255, smooth: float = 1.0) -> torch.Tensor:
+    """Mean over ``classes`` of 1 - soft Dice, pixels pooled over the batch.
+
+    logits: [N, C, H, W]; labels: [N, H, W] int (``ignore_index`` pixels left out). A class absent
+    from the batch still counts (its Dice is smooth / (sum of its probabilities + smooth)), which
+    penalises predicting it where it is not.
+    """
+    valid = (labels != ignore_index).to(logits.dtype)[:, None]
+    probs = logits.softmax(dim=1) * valid
+    onehot = F.one_hot(labels.clamp(0, logits.shape[1] - 1).long(), logits.shape[1]).permute(0, 3, 1, 2)
+    onehot = onehot.to(logits.dtype) * valid
+    idx = list(classes)
+    inter = (probs[:, idx] * onehot[:, idx]).sum(dim=(0, 2, 3))
+    total = probs[:, idx].sum(dim=(0, 2, 3)) + onehot[:, idx].sum(dim=(0, 2, 3))
+    return (1.0 - (2.0 * inter + smooth) / (total + smooth)).mean()
 
 
 def gradient_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, scales: int = 4) -> torch.Tensor:
@@ -181,8 +204,10 @@ class HOSTLoss(nn.Module):
             _check_dense("masks", t.masks, out.seg_logits.shape[:3] + out.seg_logits.shape[4:])
             logits = out.seg_logits.flatten(0, 2)
             class_weights = torch.tensor(w.mask_class_weights, dtype=logits.dtype, device=logits.device)
-            terms["mask"] = F.cross_entropy(logits, t.masks.flatten(0, 2).long(), weight=class_weights,
-                                            ignore_index=255)
+            labels = t.masks.flatten(0, 2).long()
+            terms["mask_ce"] = F.cross_entropy(logits, labels, weight=class_weights, ignore_index=255)
+            terms["mask_dice"] = soft_dice_loss(logits, labels)
+            terms["mask"] = terms["mask_ce"] + w.mask_dice * terms["mask_dice"]
             weighted.append(w.mask * terms["mask"])
         return weighted
 
@@ -258,4 +283,4 @@ class HOSTLoss(nn.Module):
 
 
 __all__ = ["LossWeights", "HOSTTargets", "LossOutput", "HOSTLoss", "confidence_regression_loss", "gradient_loss",
-           "masked_mean", "hand_vertices_from_prediction"]
+           "masked_mean", "hand_vertices_from_prediction", "soft_dice_loss"]

@@ -116,7 +116,7 @@ class HOST(nn.Module):
         x, K_net = self.prepare_inputs(images, K)
         agg = self.aggregator(x, K_net, world_to_cam.to(torch.float32), frame_ids)
         grid = (self.config.grid, self.config.grid)
-        dense = self.dense_heads(agg.taps, agg.specials, grid)
+        dense = self.dense_heads(agg.taps, agg.specials, grid, x)
         pose = self.pose_heads(agg.last[:, :, :, 0])  # final time tokens [B, F, V, 2C]
         if self.config.translation_anchor == "points":
             anchors = class_centroids(dense["points"], dense["seg_logits"])  # [B, F, classes, 3]

@@ -189,12 +189,27 @@ def surface_point_along(parts: list[trimesh.Trimesh], direction: np.ndarray) -> 
     return origin - direction * t
 
 
+PALM_LIGHTENING = (0.35, 0.22, 0.22)
+"""How much lighter (per linear RGB channel, relative) palmar skin is than dorsal skin at its most
+palm-facing; pinker too. Real palms carry less melanin than the backs of hands (more so in darker
+skin): the cue by which one view tells a palm from a back, and so a left hand from a mirrored right."""
+
+
 def skin_albedo(hand: HandModel, rng: np.random.Generator) -> np.ndarray:
-    """Per-vertex linear skin albedo: a random skin tone with soft variation."""
+    """Per-vertex linear skin albedo: a random skin tone with soft variation, palms lighter.
+
+    Palm-ness is how much a vertex's rest-pose normal faces the palm (-y in the MANO-layout rest
+    frame, for both hands: the left is the right mirrored in x).
+    """
+    import trimesh
+
     base = np.array([0.62, 0.40, 0.30]) * rng.uniform(0.55, 1.15) + rng.normal(scale=0.02, size=3)
     v = hand.v_template.numpy().astype(np.float64)
     wave = np.sin(v @ rng.normal(scale=120.0, size=3)) * 0.04
-    return np.clip(base[None] * (1.0 + wave[:, None]), 0.02, 0.95)
+    normals = trimesh.Trimesh(v, hand.faces.numpy(), process=False).vertex_normals
+    palm = np.clip(-normals[:, 1], 0.0, 1.0) ** 1.5
+    tone = 1.0 + palm[:, None] * np.asarray(PALM_LIGHTENING)[None]
+    return np.clip(base[None] * (1.0 + wave[:, None]) * tone, 0.02, 0.95)
 
 
 def hand_track(planner: GraspPlanner, grasp: Grasp, object_poses: np.ndarray, side: str,

@@ -76,6 +76,18 @@ def uv_sincos_embedding(h: int, w: int, channels: int, aspect: float, device: to
     return emb.reshape(h, w, channels).permute(2, 0, 1).to(dtype)
 
 
+CONF_LOGIT_MAX = 5.0
+"""Confidences are 1 + exp(min(logit, this)) <= 150. The confidence loss pays -alpha log c, so a
+pixel fitted exactly (which an image skip makes possible) drives c to infinity: the loss turns NaN,
+and a huge c multiplies the error's gradient until the trunk diverges. At the optimum
+c = alpha / error, so 150 stands for ~1 mm of depth error at alpha 0.2; the labels are not finer."""
+
+
+def confidence(logit: torch.Tensor) -> torch.Tensor:
+    """VGGT's "expp1" confidence, bounded (see CONF_LOGIT_MAX)."""
+    return 1.0 + torch.exp(logit.clamp(max=CONF_LOGIT_MAX))
+
+
 def activate(x: torch.Tensor, kind: Activation) -> torch.Tensor:
     if kind == "exp":
         return torch.exp(x)
@@ -84,17 +96,41 @@ def activate(x: torch.Tensor, kind: Activation) -> torch.Tensor:
     return x
 
 
+class ImageSkip(nn.Module):
+    """Full-resolution features of the input image, added to the DPT decoder's last map.
+
+    The decoder sees the image only through patch tokens, so a boundary inside a patch (a finger
+    2-3 px wide, the object's outline) is guessed from its 8x8 or 12x12 block. Two small
+    convolutions on the normalised image give the output layers pixel-exact edges, as a U-Net's
+    shallowest skip does. Zero-initialised output: at the start the head is the plain DPT.
+    """
+
+    def __init__(self, channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=2, dilation=2)
+        self.proj = nn.Conv2d(channels, out_channels, 1)
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.proj(F.relu(self.conv2(F.relu(self.conv1(image)))))
+
+
 class DPTHead(nn.Module):
     """Taps [B, F, V, P, 2C] x4 -> maps [B, F, V, out, H, W] (value channels, then conf if any).
 
     ``activation`` applies to the value channels; with ``confidence`` the last channel becomes
-    1 + exp(.) (VGGT's "expp1"), so confidences are > 1.
+    1 + exp(.) (VGGT's "expp1", bounded: :func:`confidence`), so confidences are > 1. ``image_skip`` > 0 adds
+    :class:`ImageSkip` features of that many channels (then ``forward`` needs the images).
     """
 
     def __init__(self, dim_in: int, out_dim: int, patch_size: int, features: int = 256,
                  out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024),
-                 activation: Activation = "linear", confidence: bool = True, chunk_images: int = 8) -> None:
+                 activation: Activation = "linear", confidence: bool = True, chunk_images: int = 8,
+                 image_skip: int = 0) -> None:
         super().__init__()
+        self.image_skip = ImageSkip(image_skip, features // 2) if image_skip > 0 else None
         self.patch_size = patch_size
         self.activation = activation
         self.confidence = confidence
@@ -118,8 +154,9 @@ class DPTHead(nn.Module):
         self.scratch.output_conv2 = nn.Sequential(
             nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, out_dim, 1))
 
-    def _decode(self, taps: list[torch.Tensor], specials: int, grid: tuple[int, int]) -> torch.Tensor:
-        """taps: 4 x [S, P, 2C] -> raw maps [S, out, H, W]."""
+    def _decode(self, taps: list[torch.Tensor], specials: int, grid: tuple[int, int],
+                images: torch.Tensor | None = None) -> torch.Tensor:
+        """taps: 4 x [S, P, 2C] (images [S, 3, H, W] with an image skip) -> raw maps [S, out, H, W]."""
         gh, gw = grid
         H, W = gh * self.patch_size, gw * self.patch_size
         feats = []
@@ -138,16 +175,24 @@ class DPTHead(nn.Module):
         out = s.output_conv1(out)
         out = F.interpolate(out, size=(H, W), mode="bilinear", align_corners=True)
         out = out + 0.1 * uv_sincos_embedding(H, W, out.shape[1], W / H, out.device, out.dtype)
+        if self.image_skip is not None:
+            if images is None:
+                raise ValueError("this DPT head has an image skip: pass the network's input images")
+            out = out + self.image_skip(images.to(out.dtype))
         return s.output_conv2(out)
 
-    def forward(self, taps: list[torch.Tensor], specials: int, grid: tuple[int, int]) -> torch.Tensor:
+    def forward(self, taps: list[torch.Tensor], specials: int, grid: tuple[int, int],
+                images: torch.Tensor | None = None) -> torch.Tensor:
+        """images: [B, F, V, 3, H, W] normalised network inputs (used by an image skip only)."""
         B, F_, V = taps[0].shape[:3]
         flat = [t.flatten(0, 2) for t in taps]
         S = flat[0].shape[0]
-        raw = torch.cat([self._decode([t[i:i + self.chunk_images] for t in flat], specials, grid)
+        img = images.flatten(0, 2) if images is not None and self.image_skip is not None else None
+        raw = torch.cat([self._decode([t[i:i + self.chunk_images] for t in flat], specials, grid,
+                                      None if img is None else img[i:i + self.chunk_images])
                          for i in range(0, S, self.chunk_images)], dim=0)
         if self.confidence:
-            raw = torch.cat([activate(raw[:, :-1], self.activation), 1.0 + torch.exp(raw[:, -1:])], dim=1)
+            raw = torch.cat([activate(raw[:, :-1], self.activation), confidence(raw[:, -1:])], dim=1)
         else:
             raw = activate(raw, self.activation)
         return raw.reshape(B, F_, V, *raw.shape[1:])
@@ -164,7 +209,7 @@ class DenseHeads(nn.Module):
     def __init__(self, cfg: HOSTConfig) -> None:
         super().__init__()
         kw = dict(dim_in=2 * cfg.width, patch_size=cfg.patch_size, features=cfg.dpt_features,
-                  out_channels=cfg.dpt_out_channels, chunk_images=cfg.dpt_chunk_images)
+                  out_channels=cfg.dpt_out_channels, chunk_images=cfg.dpt_chunk_images, image_skip=cfg.dpt_image_skip)
         self.shared = cfg.dpt_shared
         if self.shared:
             self.dense_head = DPTHead(out_dim=6 + cfg.seg_classes, activation="linear", confidence=False, **kw)
@@ -173,18 +218,19 @@ class DenseHeads(nn.Module):
             self.point_head = DPTHead(out_dim=4, activation="inv_log", **kw)
             self.seg_head = DPTHead(out_dim=cfg.seg_classes, activation="linear", confidence=False, **kw)
 
-    def forward(self, taps: list[torch.Tensor], specials: int, grid: tuple[int, int]) -> dict[str, torch.Tensor]:
+    def forward(self, taps: list[torch.Tensor], specials: int, grid: tuple[int, int],
+                images: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Returns depth, depth_conf [B, F, V, H, W]; points [B, F, V, H, W, 3]; points_conf;
-        seg_logits [B, F, V, classes, H, W]."""
+        seg_logits [B, F, V, classes, H, W]. images: the normalised inputs (for an image skip)."""
         if self.shared:
-            raw = self.dense_head(taps, specials, grid)
-            d = torch.cat([activate(raw[:, :, :, 0:1], "exp"), 1.0 + torch.exp(raw[:, :, :, 1:2])], dim=3)
-            p = torch.cat([activate(raw[:, :, :, 2:5], "inv_log"), 1.0 + torch.exp(raw[:, :, :, 5:6])], dim=3)
+            raw = self.dense_head(taps, specials, grid, images)
+            d = torch.cat([activate(raw[:, :, :, 0:1], "exp"), confidence(raw[:, :, :, 1:2])], dim=3)
+            p = torch.cat([activate(raw[:, :, :, 2:5], "inv_log"), confidence(raw[:, :, :, 5:6])], dim=3)
             seg = raw[:, :, :, 6:]
         else:
-            d = self.depth_head(taps, specials, grid)
-            p = self.point_head(taps, specials, grid)
-            seg = self.seg_head(taps, specials, grid)
+            d = self.depth_head(taps, specials, grid, images)
+            p = self.point_head(taps, specials, grid, images)
+            seg = self.seg_head(taps, specials, grid, images)
         return {
             "depth": d[:, :, :, 0], "depth_conf": d[:, :, :, 1],
             "points": p[:, :, :, :3].movedim(3, -1), "points_conf": p[:, :, :, 3],
@@ -192,4 +238,4 @@ class DenseHeads(nn.Module):
         }
 
 
-__all__ = ["DPTHead", "DenseHeads", "FusionBlock", "ResidualConvUnit", "uv_sincos_embedding", "activate"]
+__all__ = ["DPTHead", "ImageSkip", "DenseHeads", "FusionBlock", "ResidualConvUnit", "uv_sincos_embedding", "activate"]
