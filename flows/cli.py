@@ -327,7 +327,7 @@ def retrain(
     seed: Annotated[int, typer.Option(help="Seed of the fine-tuning.")] = 0,
     name: Annotated[Optional[str], typer.Option(help="Run name (MLflow, and HOSTPG_HOME/retrain/<name>).")] = None,
 ) -> None:
-    """Fine-tune the champion HOST on HOPG pseudo-labels + synthetic captures; promote it only if validation improves."""
+    """Fine-tune the champion HOST on HOPG pseudo-labels + synthetic captures; promote it only if its held-out figures improve."""
     _settings()
     from flows.retrain import PRIMARY, retrain_host
 
@@ -340,7 +340,7 @@ def retrain(
                + (f"; left out: {summary['pseudo_skipped']}" if summary["pseudo_skipped"] else ""))
     typer.echo(f"{PRIMARY}: champion {summary['champion_metrics'][PRIMARY]:.4f} ({summary['champion']}), candidate "
                f"{summary['candidate_metrics'][PRIMARY]:.4f} (host version {summary['candidate_version']})")
-    typer.echo(summary["decision"])
+    typer.echo(summary["decision"])  # figure by figure: the promotion rule's own words
     typer.echo(f"MLflow run {summary['mlflow_run_id']} (experiment host-retraining)")
 
 
@@ -456,6 +456,8 @@ def infer(
     stride: Annotated[int, typer.Option(help="Frames between window starts.")] = 1,
     batch: Annotated[int, typer.Option(help="Windows per forward pass.")] = 2,
     device: Annotated[Optional[str], typer.Option(help="cpu | cuda (default: settings).")] = None,
+    min_object_views: Annotated[int, typer.Option(help="Fail unless HOST finds the object in this many views "
+                                                  "(0: write host/ whatever it finds).")] = 3,
 ) -> None:
     """HOST over the whole capture in sliding windows; writes host/ of a new asset run."""
     from storage.asset_store import AssetStore
@@ -466,7 +468,8 @@ def infer(
     settings = _settings()
     try:
         summary = infer_capture(capture_id, AssetStore(settings.assets_dir), CaptureStore(settings.captures_dir),
-                                model=model, config=InferenceConfig(window=window, stride=stride, batch_windows=batch),
+                                model=model, config=InferenceConfig(window=window, stride=stride, batch_windows=batch,
+                                                       min_object_views=min_object_views),
                                 device=device or settings.torch_device, progress=sys.stderr.isatty())
     except (InferenceError, TrackingInputError) as exc:
         _fail(str(exc))
@@ -560,6 +563,24 @@ def synth(
         typer.echo(f"contact sheet: {write_contact_sheet(capture, preview)}")
 
 
+def _print_journey_scores(settings, capture_id: str, run_id: str, truth) -> None:
+    """HOST's figures and the assets' accuracy of a run on a truth-less capture, against ``truth``'s gt/."""
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureStore
+    from tasks.host_evaluation import LABELS, score_host_outputs
+    from tasks.journey import score_run
+    from tasks.tracking_types import HOST_STAGE
+
+    run = AssetStore(settings.assets_dir).open_run(capture_id, run_id, mode="r")
+    capture = CaptureStore(settings.captures_dir).open(capture_id)
+    typer.echo(f"4/4 scores of run {run_id} against the ground truth of {truth.capture_id} (kept aside)")
+    if run.has_stage(HOST_STAGE):
+        for key, value in score_host_outputs(run.read_stage(HOST_STAGE), truth).values.items():
+            typer.echo(f"    HOST {LABELS[key]:<40} {value:8.3f}")
+    for key, value in score_run(run, capture, truth).items():
+        typer.echo(f"    {key:<45} {value:8.3f}")
+
+
 @app.command()
 def demo(
     views: Annotated[int, typer.Option(help="Cameras on the ring.")] = 21,
@@ -568,11 +589,13 @@ def demo(
     seed: Annotated[int, typer.Option(help="Scene seed.")] = 0,
     hands: Annotated[int, typer.Option(help="Hands holding the object: 0, 1 or 2.")] = 2,
     hopg_steps: Annotated[int, typer.Option(help="HOPG steps (the cpu profile has 300; fewer keep the demo short).")] = 60,
-    predictions: Annotated[str, typer.Option(help="What the pipeline tracks from: gt-noise (default: GT + noise as "
-                                             "HOST's outputs) | host (the HOST model's own outputs).")] = "gt-noise",
+    predictions: Annotated[str, typer.Option(help="What the pipeline tracks from: host (default: the HOST model's own "
+                                             "outputs, on the ingested capture) | gt-noise (GT + noise as HOST's "
+                                             "outputs, on the synthetic copy).")] = "host",
 ) -> None:
     """Synthesize a 21-camera capture with ground truth as a landing folder, ingest it as a user
-    would, score HOST on it, then run the whole pipeline (process_capture) and print a summary."""
+    would, run the whole pipeline on it (process_capture: it cannot see the truth), then score HOST
+    and the assets against the synthetic copy's ground truth."""
     import shutil
     import time
 
@@ -581,11 +604,8 @@ def demo(
     from storage.asset_store import AssetStore
     from storage.capture_store import CaptureStore
     from storage.manifest import Manifest
-    from tasks.host_evaluation import LABELS, score_host_outputs
-    from tasks.host_inference import infer_capture
     from tasks.ingest import ingest_capture
     from tasks.synth.capture import SynthConfig, write_synthetic_capture
-    from tasks.tracking_types import HOST_STAGE
 
     settings = _settings()
     store = CaptureStore(settings.captures_dir)
@@ -607,31 +627,23 @@ def demo(
     b = truth.chunk(0, summary.n_frames).astype(np.float64)
     psnr = 10 * np.log10(255.0**2 / max(np.mean((a - b) ** 2), 1e-12))
     typer.echo(f"    {summary.n_views} views x {summary.n_frames} frames; video round trip PSNR {psnr:.1f} dB")
-    typer.echo("3/4 HOST (the shipped tiny model) over the ingested capture, scored against the ground truth")
-    t0 = time.perf_counter()
-    assets = AssetStore(settings.assets_dir)
-    host = infer_capture("demo", assets, store, device=settings.torch_device, progress=sys.stderr.isatty())
-    scores = score_host_outputs(assets.open_run("demo", host["run_id"], mode="r").read_stage(HOST_STAGE), truth)
-    typer.echo(f"    {host['windows']} windows in {time.perf_counter() - t0:.1f} s")
-    for key, value in scores.values.items():
-        typer.echo(f"    {LABELS[key]:<40} {value:8.3f}")
-    if predictions == "gt-noise":
-        typer.echo("    (this CPU-trained model does not find the object yet, see models/host/shipped/MODEL_CARD.md, "
-                   "so the pipeline below tracks from ground truth + noise in HOST's layout: --predictions host "
-                   "runs it on the model's own outputs)")
-    typer.echo(f"4/4 process_capture demo-synthetic: {'HOST' if predictions == 'host' else 'GT + noise stand-in'} "
-               f"-> PGO -> ICP -> HOPG ({hopg_steps} steps, a Ray job) -> export -> quality")
     from flows.process import pipeline_config, process_capture
 
     try:
         pipeline_config("cpu", predictions, 0, hopg_steps)
     except ValueError as exc:
         _fail(str(exc))
-    result = process_capture("demo-synthetic", model="champion", predictions=predictions, hopg_steps=hopg_steps)
+    target = "demo" if predictions == "host" else "demo-synthetic"
+    source = "HOST (the champion, else the shipped tiny model)" if predictions == "host" else "GT + noise stand-in"
+    typer.echo(f"3/4 process_capture {target}: {source} -> PGO -> ICP -> HOPG ({hopg_steps} steps, a Ray job) "
+               "-> export -> quality" + (" (the capture has no gt/: GT-free checks only)" if target == "demo" else ""))
+    result = process_capture(target, model="champion", predictions=predictions, hopg_steps=hopg_steps)
     _print_capture_result(result)
     for key, value in sorted(result.get("metrics", {}).items()):
         if key.startswith("quality."):
             typer.echo(f"    {key:<48} {value:10.3f}")
+    if predictions == "host":
+        _print_journey_scores(settings, "demo", result["run_id"], truth)
     typer.echo(f"done in {time.perf_counter() - started:.1f} s: "
                + ("succeeded" if result["success"] else f"failed ({result['failure_reason']})"))
     typer.echo(f"next: `hostpg ls`; MLflow: `.venv/bin/mlflow ui --backend-store-uri {settings.effective_mlflow_uri}`; "

@@ -15,6 +15,10 @@ Besides the tracking layout (tasks/tracking_types.py), host/ holds::
     hand_pose    (N, 2, 16, 3)   f4   MANO-layout axis-angle (global orientation first)
     hand_trans   (N, 2, 3)       f4   metres, world
     hand_visible (N, 2)          f4   share of views in which the hand's mask has >= 3 pixels
+
+With ``consensus`` (rigs of 6 or more views) the class maps are fused across views in 3D before
+they are written (tasks/host_consensus.py); attrs ``consensus`` and ``object_views`` (views in which
+the object was found) record what was done and found.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from models.host.network import HOST
 from models.host.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from storage.asset_store import AssetRun, AssetStore
 from storage.capture_store import Capture, CaptureError, CaptureStore
+from tasks.host_consensus import ViewConsensus
 from tasks.tracking_types import (HOST_STAGE, DepthCameras, TrackingInputError, WindowPredictions,
                                   create_host_group, write_host_windows)
 
@@ -55,6 +60,15 @@ class InferenceConfig:
     """Windows per forward pass."""
     views: tuple[int, ...] | None = None
     """A subset of the cameras (evaluation of sparse rigs); None = all. The tracking stage needs all."""
+    consensus: bool = False
+    """Fuse the views' class maps in 3D (tasks/host_consensus.py) before they are written; skipped
+    on rigs of fewer than ``consensus_min_views`` cameras. Off by default: on the shipped model's
+    held-out captures it moved the mask IoUs by at most 0.015 either way (its views err together,
+    not independently) for ~2 s per frame (benchmarks/host_eval.py, RESULTS.md)."""
+    consensus_min_views: int = 6
+    min_object_views: int = 3
+    """infer_capture fails (the HOST stage, with the count) unless the object is found in at least
+    this many views: in a view, the object class covers VISIBLE_PIXELS or more in half its frames."""
 
 
 def window_starts(n_frames: int, window: int, stride: int = 1) -> np.ndarray:
@@ -175,13 +189,19 @@ def run_inference(capture: Capture, model: HOST, group: Any, config: InferenceCo
     acc: dict[int, FrameAccumulator] = {}
     next_final, peak_acc = 0, 0
 
+    consensus = ViewConsensus(runner.cameras) if config.consensus and V >= config.consensus_min_views else None
+    object_frames = np.zeros(V, np.int64)
+
     def finalise(f: int) -> None:
         a = acc.pop(f)
         probs = a.mean("seg")  # [V, 4, S, S]
+        if consensus is not None:
+            probs = torch.from_numpy(consensus.fuse(probs.cpu().numpy(), a.mean("depth").cpu().numpy()))
         masks[f] = probs[:, 3].cpu().numpy()
         depth[f] = a.mean("depth").cpu().numpy()
         seg[f] = probs.cpu().numpy().astype(np.float16)
         labels = probs.argmax(dim=1)  # [V, S, S]
+        object_frames[:] += ((labels == 3).flatten(1).sum(1) >= VISIBLE_PIXELS).numpy()
         for h in range(2):
             hands["hand_visible"][f, h] = float(((labels == h + 1).flatten(1).sum(1) >= VISIBLE_PIXELS).float().mean())
         hands["hand_betas"][f] = a.mean("betas").cpu().numpy()
@@ -226,9 +246,11 @@ def run_inference(capture: Capture, model: HOST, group: Any, config: InferenceCo
     rotations[:, 0] = np.eye(3)
     windows = WindowPredictions(starts, rotations, translations, N)
     write_host_windows(group, windows)
+    object_views = int((object_frames * 2 >= N).sum())
     group.attrs.update({"source": "host", "image_size": S, "hand_order": ["left", "right"],
-                        "view_ids": runner.views})
+                        "view_ids": runner.views, "consensus": consensus is not None, "object_views": object_views})
     return {"capture_id": capture.capture_id, "n_frames": N, "n_views": V, "windows": len(starts),
+            "object_views": object_views, "consensus": consensus is not None,
             "window": F, "stride": config.stride, "resolution": S,
             "peak_frames_held": runner.peak_frames_held, "peak_frames_accumulated": peak_acc}
 
@@ -252,6 +274,12 @@ def infer_capture(capture_id: str, assets: AssetStore, captures: CaptureStore, m
     with run.write_stage(HOST_STAGE, config_hash=config_hash) as group:
         summary = run_inference(capture, net, group, config, device=device, progress=progress)
         group.attrs["model"] = str(path)
+        if summary["object_views"] < config.min_object_views:
+            # Raised inside the stage: nothing is committed, and the run fails here, named, instead of
+            # at tracking with "no object points".
+            raise InferenceError(f"HOST found the object in {summary['object_views']} of {summary['n_views']} views "
+                                 f"of {capture.capture_id} (at least {config.min_object_views} needed): an empty "
+                                 "rig, hands only, or an object this model does not recognise")
     summary.update(run_id=run.run_id, model=str(path), seconds=time.perf_counter() - started,
                    run_path=str(run.path))
     return summary

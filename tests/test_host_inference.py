@@ -75,7 +75,8 @@ def _direct(model, capture, start: int, window: int):
 def test_inference_averages_overlapping_windows_exactly_and_streams(setup) -> None:
     root, captures, capture, model, path = setup
     assets = AssetStore(root / "assets")
-    config = InferenceConfig(window=5, stride=1, batch_windows=2)
+    # An untrained model finds no object: the gate is off here, this test is about the averaging.
+    config = InferenceConfig(window=5, stride=1, batch_windows=2, min_object_views=0)
     summary = infer_capture("c", assets, captures, model=path, config=config)
     run = assets.open_run("c", summary["run_id"], mode="r")
     host = run.read_stage(HOST_STAGE)
@@ -111,8 +112,11 @@ def test_cli_infer_writes_host_and_names_a_missing_model(setup, monkeypatch) -> 
     root, captures, capture, model, path = setup
     monkeypatch.setenv("HOSTPG_HOME", str(root))
     runner = CliRunner()
-    result = runner.invoke(app, ["infer", "c", "--model", str(path), "--stride", "2", "--batch", "3"])
+    result = runner.invoke(app, ["infer", "c", "--model", str(path), "--stride", "2", "--batch", "3",
+                                 "--min-object-views", "0"])
     assert result.exit_code == 0, result.output
+    gated = runner.invoke(app, ["infer", "c", "--model", str(path)])  # the untrained model finds no object
+    assert gated.exit_code == 1 and "HOST found the object in 0 of 3 views" in gated.output, gated.output
     assert "windows of 5 frames" in result.output
     missing = runner.invoke(app, ["infer", "c", "--model", str(root / "nope.pt")])
     assert missing.exit_code == 1 and "nope.pt not found" in missing.output

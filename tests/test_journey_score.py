@@ -1,0 +1,35 @@
+"""Scoring a run of a truth-less capture against a synthetic copy: exact inputs score zero, a known
+rotation scores its angle, and a capture that is not the copy is refused by name."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from storage.asset_store import AssetStore
+from storage.capture_store import CaptureStore
+from tasks.gt_predictions import align_to_first_frame
+from tasks.journey import JourneyScoreError, score_run
+from tasks.synth.capture import SynthConfig, write_synthetic_capture
+
+
+def test_track_poses_scored_against_the_truth(tmp_path) -> None:
+    store = CaptureStore(tmp_path / "captures")
+    truth = write_synthetic_capture(store, SynthConfig(views=3, frames=4, size=32, seed=2, supersample=1), "truth")
+    other = write_synthetic_capture(store, SynthConfig(views=4, frames=4, size=32, seed=2, supersample=1), "other")
+    poses = align_to_first_frame(np.asarray(truth.group["gt"]["object_to_world"][:], np.float64))
+    turned = poses.copy()
+    turned[:, :3, :3] = poses[:, :3, :3] @ Rotation.from_rotvec([0.0, 0.0, np.radians(5.0)]).as_matrix()
+    turned[:, :3, 3] += [0.003, 0.0, 0.004]
+    run = AssetStore(tmp_path / "assets").create_run("truth")
+    with run.write_stage("track") as group:
+        group.create_array("object_to_world_pgo", data=turned)
+        group.create_array("object_to_world", data=poses)
+    scores = score_run(run, truth, truth)
+    assert scores["object_rotation_err_deg_icp"] < 1e-6 and scores["object_translation_err_mm_icp"] < 1e-6
+    assert scores["object_rotation_err_deg_pgo"] == pytest.approx(5.0, abs=1e-6)
+    assert scores["object_translation_err_mm_pgo"] == pytest.approx(5.0, abs=1e-6)
+    assert "object_rotation_err_deg" not in scores  # no hopg/ yet: nothing claimed for it
+    with pytest.raises(JourneyScoreError, match=r"'truth' has 3 views x 4 frames, the truth 'other' 4 x 4"):
+        score_run(run, truth, other)
