@@ -10,13 +10,17 @@
 3. fine-tuning of the current champion (registry ``host@champion``, else the shipped checkpoint)
    on the mixture (``retrain.pseudo_fraction`` of chunks from pseudo-labelled captures) at the
    paper's stage-2 rate (1e-5) with warm-up;
-4. champion and candidate evaluated on the same fixed validation chunks. The primary metric is
-   HOST's total loss on the held-out *synthetic* captures, whose labels are exact: pseudo-labels
-   cannot vouch for themselves, so a candidate trained on bad labels cannot pass by agreeing with
-   them. The loss on held-out pseudo-labelled captures is logged beside it;
+4. champion and candidate evaluated on the held-out *synthetic* captures, whose labels are exact
+   (pseudo-labels cannot vouch for themselves, so a candidate trained on bad labels cannot pass by
+   agreeing with them): full sliding-window inference scored into the figures that matter
+   (object and hand mask IoU, foreground depth AbsRel, object rotation in the window, hand MPJPE;
+   tasks/host_evaluation.py). The validation losses on the synthetic and pseudo-labelled
+   captures are logged beside them;
 5. the candidate is registered as a new version of ``host`` with its metrics; the alias
-   ``champion`` moves to it only if its primary loss beats the champion's by more than
-   ``retrain.min_improvement``; otherwise the version is tagged with the reason.
+   ``champion`` moves to it only if one figure is better by more than its margin and none is worse
+   by more than it (``retrain.promotion_iou_margin`` absolute for IoUs,
+   ``retrain.promotion_relative_margin`` of the champion's value for errors); otherwise the
+   version is tagged with the reason, figure by figure.
 
 Everything is one MLflow run in the experiment ``host-retraining``.
 """
@@ -35,6 +39,7 @@ from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
 from storage.settings import Settings, get_settings
+from tasks.host_evaluation import promotion_verdict
 
 log = logging.getLogger(__name__)
 EXPERIMENT = "host-retraining"
@@ -117,6 +122,21 @@ def validation_losses(model_path: Path, val_sets: dict[str, list], device: str) 
     return out
 
 
+def held_out_figures(model_path: Path, items: list[LabelledCapture], settings: Settings) -> dict[str, float]:
+    """HOST's held-out figures (tasks/host_evaluation.py) of a checkpoint: full sliding-window inference
+    on each validation capture, scored against its gt/, averaged over the captures."""
+    from models.host.checkpoint import load_checkpoint
+    from storage.capture_store import CaptureStore
+    from tasks.host_evaluation import TrainingPrior, evaluate_capture, summarise
+
+    store = CaptureStore(settings.captures_dir)
+    captures = [store.open(i.capture_id) for i in items]
+    model = load_checkpoint(model_path, settings.torch_device)
+    prior = TrainingPrior.from_captures(captures)
+    results = [evaluate_capture(model, c, prior, device=settings.torch_device) for c in captures]
+    return {k: row["model"] for k, row in summarise(results).items()}
+
+
 @task(name="fine-tune-host", retries=0, cache_policy=NO_CACHE)
 def fine_tune_task(champion_path: str, train_items: list[LabelledCapture], pseudo_fraction: float,
                    out_dir: str, steps: int, seed: int, tracker: Any = None) -> dict[str, Any]:
@@ -160,7 +180,8 @@ def synthetic_items(settings: Settings, seeds: str, prefix: str) -> list[Labelle
 @flow(name="retrain-host", log_prints=False)
 def retrain_host(steps: int | None = None, pseudo_fraction: float | None = None, use_pseudo: bool = True,
                  promote: bool = True, seed: int = 0, name: str | None = None) -> dict[str, Any]:
-    """Fine-tune the champion on synthetic + pseudo-labelled captures; promote only if better.
+    """Fine-tune the champion on synthetic + pseudo-labelled captures; promote only if better on the
+    held-out figures (mask IoUs, depth, object rotation, hand MPJPE; tasks.host_evaluation.promotion_verdict).
 
     steps / pseudo_fraction override the settings' ``retrain`` values; ``use_pseudo=False`` trains
     on synthetic captures alone (the ablation); ``promote=False`` registers without moving the alias.
@@ -217,11 +238,14 @@ def retrain_host(steps: int | None = None, pseudo_fraction: float | None = None,
                     "pseudo": load_tensors(pseudo_val, size, settings)}
         before = validation_losses(champion.path, val_sets, settings.torch_device)
         after = validation_losses(Path(tuned["candidate"]), val_sets, settings.torch_device)
-        better = after[PRIMARY] < before[PRIMARY] - r.min_improvement
-        reason = (f"{PRIMARY} {after[PRIMARY]:.4f} vs the champion's {before[PRIMARY]:.4f}"
-                  + ("" if better else f" (needs to be lower by more than {r.min_improvement})"))
+        figures_before = held_out_figures(champion.path, synth_val, settings)
+        figures_after = held_out_figures(Path(tuned["candidate"]), synth_val, settings)
+        better, reason = promotion_verdict(figures_before, figures_after, r.promotion_iou_margin,
+                                           r.promotion_relative_margin)
         tracker.log_metrics({**{f"champion_{k}": v for k, v in before.items()},
                              **{f"candidate_{k}": v for k, v in after.items()},
+                             **{f"champion_heldout_{k}": v for k, v in figures_before.items()},
+                             **{f"candidate_heldout_{k}": v for k, v in figures_after.items()},
                              "pseudo_captures_train": len(pseudo_train), "pseudo_captures_val": len(pseudo_val),
                              "pseudo_runs_skipped": len(skipped), "promoted": float(better and promote)})
         tracker.log_artifact(Path(tuned["candidate"]))
@@ -229,6 +253,7 @@ def retrain_host(steps: int | None = None, pseudo_fraction: float | None = None,
         version = registry.register_candidate(settings, run.run_id, run.artifact_uri, {
             "primary_metric": PRIMARY, PRIMARY: f"{after[PRIMARY]:.6f}",
             f"champion_{PRIMARY}": f"{before[PRIMARY]:.6f}", "compared_with": champion.version,
+            **{f"heldout_{k}": f"{v:.6f}" for k, v in figures_after.items()},
             "pseudo_captures": str(len(pseudo_train)), "steps": str(steps)})
         promoted = better and promote
         if promoted:
@@ -241,7 +266,8 @@ def retrain_host(steps: int | None = None, pseudo_fraction: float | None = None,
         tracker.set_tags({"decision": decision, "candidate_version": version})
     summary = {"name": name, "champion": champion.version, "candidate_version": version,
                "candidate_path": tuned["candidate"], "promoted": promoted, "decision": decision,
-               "champion_metrics": before, "candidate_metrics": after, "pseudo_train": [i.name for i in pseudo_train],
+               "champion_metrics": before, "candidate_metrics": after, "champion_figures": figures_before,
+               "candidate_figures": figures_after, "pseudo_train": [i.name for i in pseudo_train],
                "pseudo_val": [i.name for i in pseudo_val], "pseudo_skipped": skipped,
                "fine_tune": tuned, "wall_seconds": time.perf_counter() - started, "mlflow_run_id": run.run_id}
     log.info("retrain %s: %s", name, decision)

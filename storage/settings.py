@@ -120,9 +120,13 @@ class RetrainSettings(BaseModel):
     min_frame_psnr_db: float = Field(
         22.0, description="Pseudo-label quality filter: frames whose HOPG render reaches less PSNR "
         "against the captured images (all views) are not trained on.")
-    min_improvement: float = Field(
-        0.0, ge=0.0, description="The candidate is promoted only if its primary validation loss is "
-        "lower than the champion's by more than this (absolute).")
+    promotion_iou_margin: float = Field(
+        0.01, ge=0.0, description="A candidate's held-out object / hand mask IoU counts as better (worse) "
+        "than the champion's when higher (lower) by more than this.")
+    promotion_relative_margin: float = Field(
+        0.02, ge=0.0, description="A held-out error (depth AbsRel, object rotation, hand MPJPE) counts as "
+        "better (worse) when lower (higher) than the champion's by more than this share of it. The "
+        "candidate is promoted when one figure is better and none is worse.")
 
 
 class Settings(BaseSettings):

@@ -1,13 +1,14 @@
 """Held-out accuracy of a HOST model on synthetic captures, next to trivial baselines.
 
 Each capture runs through the same sliding-window inference as production (into an in-memory
-group), and its outputs are compared with the capture's ``gt/`` at the network resolution:
+group), and its outputs are compared with the capture's ``gt/`` (depth at the network resolution):
 
-* mask IoU: object class, and the mean of the left- and right-hand class IoUs (pixels pooled over
-  all frames and views);
+* mask IoU: object class, and the mean of the left- and right-hand class IoUs (so a model that
+  swaps left and right scores low), pixels pooled over all frames and views, at the capture's own
+  resolution (labels nearest-upsampled);
 * depth AbsRel: mean |d - d_gt| / d_gt over foreground pixels (hands and object);
 * object rotation error within a window: geodesic angle between the predicted and true
-  R_{w->w+k} (k >= 1), degrees; object translation error: ||t - t_gt||, mm, per window frame;
+  R_{w->w+k} (k >= 1), degrees, mean and median; object translation error: ||t - t_gt||, mm, per window frame;
 * hand MPJPE: the 21 keypoints of the window-averaged hand parameters vs ground truth, mm,
   in world (absolute) and after subtracting the wrist (root-relative), present hands only.
 
@@ -18,6 +19,7 @@ median foreground depth of the training captures).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -28,7 +30,7 @@ import zarr
 
 from models.hand import hand_model
 from models.host.checkpoint import load_checkpoint
-from models.host.data import ground_truth_maps
+from models.host.data import ground_truth_maps, resize_nearest
 from storage.capture_store import Capture, CaptureStore
 from tasks.host_inference import InferenceConfig, run_inference
 from tasks.tracking_types import read_host_predictions
@@ -99,8 +101,7 @@ def _keypoints(side: str, betas: np.ndarray, pose: np.ndarray, trans: np.ndarray
 def evaluate_capture(model, capture: Capture, prior: TrainingPrior, views: Sequence[int] | None = None,
                      config: InferenceConfig = InferenceConfig(), device: str = "cpu") -> CaptureMetrics:
     """Run HOST on one capture (optionally a view subset) and score it against gt/."""
-    config = InferenceConfig(window=config.window, stride=config.stride, batch_windows=config.batch_windows,
-                             views=tuple(views) if views is not None else None)
+    config = dataclasses.replace(config, views=tuple(views) if views is not None else None)
     group = zarr.open_group(zarr.storage.MemoryStore(), mode="w", zarr_format=3)
     run_inference(capture, model, group, config, device=device)
     return score_host_outputs(group, capture, prior)
@@ -117,8 +118,15 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
     labels = np.asarray(group["seg_prob"][:], np.float32).argmax(axis=2)  # [N, V, S, S]
     depth = np.asarray(group["depth"][:])
     m = CaptureMetrics(capture.capture_id, len(view_ids))
-    m.values["object_iou"] = _iou(labels == 3, gt_masks == 3)
-    m.values["hand_iou"] = float(np.nanmean([_iou(labels == c, gt_masks == c) for c in (1, 2)]))
+    # Masks are scored at the capture's resolution (labels nearest-upsampled), where a user uses them.
+    full, full_gt = labels, gt_masks
+    if capture.height == capture.width:  # else (non-square frames) at the network resolution
+        N, H = capture.n_frames, capture.height
+        full_gt = np.stack([capture.ground_truth_block("masks", 0, N, [v])[:, 0] for v in view_ids], axis=1)
+        full = resize_nearest(torch.from_numpy(labels.reshape(-1, S, S).astype(np.uint8)), H).numpy()
+        full = full.reshape(full_gt.shape)
+    m.values["object_iou"] = _iou(full == 3, full_gt == 3)
+    m.values["hand_iou"] = float(np.nanmean([_iou(full == c, full_gt == c) for c in (1, 2)]))
     fg = (gt_masks > 0) & (gt_depth > 0)
     m.values["depth_absrel"] = float(np.mean(np.abs(depth[fg] - gt_depth[fg]) / gt_depth[fg]))
     if prior is not None:
@@ -139,6 +147,8 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
                 for s in windows.window_starts for k in range(1, windows.window_size)]
     m.values["rotation_err_deg"] = float(np.mean(rot_err))
     m.baselines["rotation_err_deg"] = float(np.mean(base_rot))
+    m.values["rotation_err_deg_median"] = float(np.median(rot_err))
+    m.baselines["rotation_err_deg_median"] = float(np.median(base_rot))
     m.values["translation_err_mm"] = 1000 * float(np.mean(trans_err))
     if prior is not None:
         m.baselines["translation_err_mm"] = 1000 * float(np.mean(base_trans))
@@ -173,10 +183,43 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
 
 
 AIMS = {"object_iou": (">=", 0.85), "hand_iou": (">=", 0.85), "depth_absrel": ("<=", 0.03),
-        "rotation_err_deg": ("<=", 5.0), "translation_err_mm": ("<=", 10.0), "mpjpe_mm": ("<=", 15.0)}
-LABELS = {"object_iou": "object mask IoU", "hand_iou": "hand mask IoU", "depth_absrel": "depth AbsRel (fg)",
-          "rotation_err_deg": "object rotation err, deg (in window)", "translation_err_mm": "object translation err, mm",
+        "rotation_err_deg": ("<=", 5.0), "rotation_err_deg_median": ("<=", 3.0), "translation_err_mm": ("<=", 10.0),
+        "mpjpe_mm": ("<=", 15.0)}
+LABELS = {"object_iou": "object mask IoU", "hand_iou": "hand mask IoU (left/right apart)", "depth_absrel": "depth AbsRel (fg)",
+          "rotation_err_deg": "object rotation err, deg (in window)",
+          "rotation_err_deg_median": "object rotation err, deg (in window, median)", "translation_err_mm": "object translation err, mm",
           "mpjpe_mm": "hand MPJPE, mm (world)", "mpjpe_rr_mm": "hand MPJPE, mm (root-relative)"}
+
+
+PROMOTION_FIGURES = {"object_iou": "higher", "hand_iou": "higher", "depth_absrel": "lower",
+                     "rotation_err_deg_median": "lower", "mpjpe_mm": "lower"}
+"""The held-out figures a retrained HOST must improve (and not worsen) to replace the champion."""
+
+
+def promotion_verdict(champion: dict[str, float], candidate: dict[str, float], iou_margin: float = 0.01,
+                      relative_margin: float = 0.02) -> tuple[bool, str]:
+    """(promote?, reason) from two models' held-out figures (:data:`PROMOTION_FIGURES`).
+
+    A figure counts as better (worse) when it moves the right (wrong) way by more than its margin:
+    ``iou_margin`` absolute for IoUs, ``relative_margin`` of the champion's value for errors. The
+    candidate is promoted when at least one figure is better and none is worse; a total loss that
+    moves by 0.1 % says nothing, and a gain in one figure bought by a loss in another is no gain.
+    """
+    better, worse, parts = [], [], []
+    for key, direction in PROMOTION_FIGURES.items():
+        a, b = champion.get(key), candidate.get(key)
+        if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):
+            continue
+        margin = iou_margin if key.endswith("_iou") else relative_margin * abs(a)
+        gain = (b - a) if direction == "higher" else (a - b)
+        verdict = "better" if gain > margin else "worse" if gain < -margin else "same"
+        (better if verdict == "better" else worse if verdict == "worse" else []).append(key)
+        parts.append(f"{key} {b:.4g} vs {a:.4g} ({verdict})")
+    if not parts:
+        return False, "no held-out figure could be compared"
+    promote = bool(better) and not worse
+    rule = f"margins: IoU {iou_margin:+.3f}, errors {relative_margin:.0%}"
+    return promote, "; ".join(parts) + f" [{rule}]"
 
 
 def summarise(results: Sequence[CaptureMetrics]) -> dict[str, dict[str, float]]:
@@ -212,4 +255,4 @@ def evaluate_model(model_path: Path, store: CaptureStore, eval_ids: Sequence[str
 
 
 __all__ = ["TrainingPrior", "CaptureMetrics", "evaluate_capture", "evaluate_model", "summarise", "markdown_table",
-           "AIMS", "score_host_outputs"]
+           "AIMS", "score_host_outputs", "PROMOTION_FIGURES", "promotion_verdict"]

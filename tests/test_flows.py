@@ -232,6 +232,7 @@ def test_pseudo_labels_retraining_and_promotion_gate(factory, monkeypatch: pytes
     from flows.process import process_capture
     from flows.retrain import PRIMARY, retrain_host
     from storage.asset_store import AssetStore
+    from tasks.host_evaluation import promotion_verdict
     from storage.registry import CHAMPION, model_versions
     from tasks.pseudo_labels import PSEUDO_STAGE, successful_runs
 
@@ -248,7 +249,10 @@ def test_pseudo_labels_retraining_and_promotion_gate(factory, monkeypatch: pytes
         assert summary["label_pixel_accuracy"] > 0.9 and summary["label_depth_absrel"] < 0.05, summary
     before, after = clean["champion_metrics"][PRIMARY], clean["candidate_metrics"][PRIMARY]
     assert np.isfinite(before) and np.isfinite(after) and before > 0
-    assert clean["promoted"] == (after < before)
+    figures = (clean["champion_figures"], clean["candidate_figures"])
+    assert set(figures[0]) >= {"object_iou", "hand_iou", "depth_absrel", "rotation_err_deg", "mpjpe_mm"}
+    assert clean["promoted"] == promotion_verdict(*figures, 0.01, 0.02)[0]
+    assert "object_iou" in clean["decision"] and "mpjpe_mm" in clean["decision"]
     versions = model_versions(factory)
     assert [v["version"] for v in versions] == [clean["candidate_version"]]
     assert float(versions[0][PRIMARY]) == pytest.approx(after, abs=1e-5)
@@ -259,6 +263,7 @@ def test_pseudo_labels_retraining_and_promotion_gate(factory, monkeypatch: pytes
     monkeypatch.setenv("HOSTPG_RETRAIN__LR", "3e-3")
     bad = retrain_host(steps=4, pseudo_fraction=1.0, name="loop-corrupted")
     assert bad["candidate_metrics"][PRIMARY] > bad["champion_metrics"][PRIMARY]
+    assert "(worse)" in bad["decision"]
     assert not bad["promoted"] and bad["decision"].startswith("kept the champion")
     versions = {v["version"]: v for v in model_versions(factory)}
     assert CHAMPION not in versions[bad["candidate_version"]]["aliases"]
