@@ -14,7 +14,6 @@ from tasks.host_inference import window_starts
 from tasks.synth.capture import SynthConfig, write_synthetic_capture
 from tasks.tracking_types import DepthCameras, WindowPredictions, create_host_group, write_host_windows
 
-SIZE = 32
 
 
 @pytest.fixture(scope="module")
@@ -25,15 +24,16 @@ def captures(tmp_path_factory):
     return held_out, train
 
 
-def exact_outputs(capture, rot_offset_deg: float = 0.0, trans_offset_m: float = 0.0) -> zarr.Group:
-    """A host/ group holding the ground truth itself (optionally perturbed)."""
-    gt = CaptureTensors.load(capture, SIZE)
+def exact_outputs(capture, rot_offset_deg: float = 0.0, trans_offset_m: float = 0.0, size: int | None = None) -> zarr.Group:
+    """A host/ group holding the ground truth itself (optionally perturbed), at ``size`` (default: the capture's)."""
+    size = size or capture.height
+    gt = CaptureTensors.load(capture, size)
     group = zarr.open_group(zarr.storage.MemoryStore(), mode="w", zarr_format=3)
     cams = capture.cameras
-    dc = DepthCameras.from_rig(cams.K, cams.dist, cams.world_to_cam, (capture.height, capture.width), (SIZE, SIZE))
+    dc = DepthCameras.from_rig(cams.K, cams.dist, cams.world_to_cam, (capture.height, capture.width), (size, size))
     N, V = capture.n_frames, capture.n_views
     masks, depth = create_host_group(group, dc, N, 5)
-    seg = group.create_array("seg_prob", shape=(N, V, 4, SIZE, SIZE), dtype="float16")
+    seg = group.create_array("seg_prob", shape=(N, V, 4, size, size), dtype="float16")
     labels = gt.masks.transpose(0, 1).long()  # [N, V, S, S]
     onehot = torch.nn.functional.one_hot(labels, 4).permute(0, 1, 4, 2, 3).numpy()
     seg[:] = onehot.astype(np.float16)
@@ -58,6 +58,9 @@ def test_exact_outputs_score_perfectly_and_baselines_do_not(captures) -> None:
     prior = TrainingPrior.from_captures([train])
     m = score_host_outputs(exact_outputs(held_out), held_out, prior)
     assert m.values["object_iou"] == pytest.approx(1.0) and m.values["hand_iou"] == pytest.approx(1.0)
+    # Masks are scored at the capture's resolution: exact labels at half of it lose their outlines.
+    coarse = score_host_outputs(exact_outputs(held_out, size=held_out.height // 2), held_out, prior)
+    assert 0.5 < coarse.values["object_iou"] < 0.95 and 0.5 < coarse.values["hand_iou"] < 0.95
     assert m.values["depth_absrel"] < 1e-6
     assert m.values["rotation_err_deg"] < 1e-3 and m.values["translation_err_mm"] < 1e-6
     assert m.values["mpjpe_mm"] < 1e-3 and m.values["mpjpe_rr_mm"] < 1e-3
