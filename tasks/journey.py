@@ -73,7 +73,7 @@ def score_run(run: AssetRun, capture: Capture, truth: Capture, frame_stride: int
         out["hand_mpvpe_mm"] = float(1000 * np.mean(np.concatenate(errors)))
     if run.has_stage("export") and "object_mesh" in run.read_stage("export"):
         mesh = run.read_stage("export")["object_mesh"]
-        if len(mesh["vertices"]):
+        if mesh["vertices"].shape[0]:
             out.update(_surface_accuracy(trimesh.Trimesh(np.asarray(mesh["vertices"][:]), np.asarray(mesh["faces"][:]),
                                                          process=False), poses, pred, truth, frame_stride, samples))
     return out

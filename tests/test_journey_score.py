@@ -33,3 +33,22 @@ def test_track_poses_scored_against_the_truth(tmp_path) -> None:
     assert "object_rotation_err_deg" not in scores  # no hopg/ yet: nothing claimed for it
     with pytest.raises(JourneyScoreError, match=r"'truth' has 3 views x 4 frames, the truth 'other' 4 x 4"):
         score_run(run, truth, other)
+
+
+def test_exact_assets_have_zero_surface_accuracy(tmp_path) -> None:
+    """hopg/ poses and an export/ mesh that are the truth (in tracking's canonical frame) score ~0."""
+    store = CaptureStore(tmp_path / "captures")
+    truth = write_synthetic_capture(store, SynthConfig(views=3, frames=4, size=32, seed=4, hands=0, supersample=1), "t")
+    gt = truth.group["gt"]
+    poses = align_to_first_frame(np.asarray(gt["object_to_world"][:], np.float64))
+    R0 = np.asarray(gt["object_to_world"][0], np.float64)[:3, :3]
+    run = AssetStore(tmp_path / "assets").create_run("t")
+    with run.write_stage("hopg") as group:
+        group.create_array("object_to_world", data=poses)
+    with run.write_stage("export") as group:
+        mesh = group.create_group("object_mesh")
+        mesh.create_array("vertices", data=np.asarray(gt["object_mesh/vertices"][:], np.float64) @ R0.T)
+        mesh.create_array("faces", data=np.asarray(gt["object_mesh/faces"][:]))
+    scores = score_run(run, truth, truth, frame_stride=1, samples=500)
+    assert scores["object_rotation_err_deg"] < 1e-6 and scores["object_translation_err_mm"] < 1e-6
+    assert scores["object_surface_accuracy_mm_median"] < 1e-3 and scores["surface_accuracy_mm_median"] < 1e-3
