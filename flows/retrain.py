@@ -127,13 +127,11 @@ def held_out_figures(model_path: Path, items: list[LabelledCapture], settings: S
     on each validation capture, scored against its gt/, averaged over the captures."""
     from models.host.checkpoint import load_checkpoint
     from storage.capture_store import CaptureStore
-    from tasks.host_evaluation import TrainingPrior, evaluate_capture, summarise
+    from tasks.host_evaluation import evaluate_capture, summarise
 
     store = CaptureStore(settings.captures_dir)
-    captures = [store.open(i.capture_id) for i in items]
     model = load_checkpoint(model_path, settings.torch_device)
-    prior = TrainingPrior.from_captures(captures)
-    results = [evaluate_capture(model, c, prior, device=settings.torch_device) for c in captures]
+    results = [evaluate_capture(model, store.open(i.capture_id), None, device=settings.torch_device) for i in items]
     return {k: row["model"] for k, row in summarise(results).items()}
 
 

@@ -512,6 +512,20 @@ def object_mesh_from_fit(fit: SceneFit, inputs: HopgInputs, prof: HopgProfile) -
 def surface_accuracy(fit: SceneFit, mesh: ObjectMesh, capture: Capture, stride: int, samples: int = 2000) -> dict[str, float]:
     """The paper's Surface Accuracy: one-way distance from the predicted object and hand surfaces
     (posed per frame) to the GT combined mesh of that frame; median over frames and samples, mm."""
+    hands = {s: (v.double().cpu().numpy(), fit.hands.faces(s).cpu().numpy(), fit.hand_present[s])
+             for s, v in fit.hands.vertices().items()} if fit.hands else {}
+    _, d = surface_distances(trimesh.Trimesh(mesh.vertices, mesh.faces, process=False),
+                             fit.obj.poses().double().cpu().numpy(), hands, capture, stride, samples)
+    return {"surface_accuracy_mm_median": float(1000 * np.median(d)), "surface_accuracy_mm_mean": float(1000 * d.mean())}
+
+
+def surface_distances(obj: trimesh.Trimesh, poses: np.ndarray, hands: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                      capture: Capture, stride: int, samples: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (m) of surface samples to ``capture``'s GT combined mesh (object + present hands)
+    of every ``stride``-th frame: (object samples, object and hand samples).
+
+    obj: the predicted object mesh in its canonical frame, posed by ``poses`` [F, 4, 4]; hands:
+    side -> (vertices [F, V, 3], faces, present [F])."""
     from tasks.hopg_inputs import gt_hands
 
     gt = capture.group["gt"]
@@ -520,25 +534,22 @@ def surface_accuracy(fit: SceneFit, mesh: ObjectMesh, capture: Capture, stride: 
     truth, present = gt_hands(capture)
     gt_hand_v = {s: _hand_vertices(s, *truth[s]) for s in truth}
     gt_hand_faces = {s: hand_model(s).faces.numpy() for s in truth}
-    pred_obj = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    pred_hands = {s: v.double().cpu().numpy() for s, v in fit.hands.vertices().items()} if fit.hands else {}
-    poses = fit.obj.poses().double().cpu().numpy()
     rng = np.random.default_rng(0)
-    dists = []
-    for f in range(0, fit.n_frames, stride):
+    object_d, all_d = [], []
+    for f in range(0, len(poses), stride):
         parts_gt = [gt_obj.copy().apply_transform(gt_poses[f])]
         parts_gt += [trimesh.Trimesh(gt_hand_v[s][f], gt_hand_faces[s], process=False)
                      for s in gt_hand_v if present[s][f]]
         combined = trimesh.util.concatenate(parts_gt)
-        pts = [trimesh.sample.sample_surface(pred_obj.copy().apply_transform(poses[f]), samples, seed=int(rng.integers(1 << 31)))[0]]
-        for side, v in pred_hands.items():
-            if fit.hand_present[side][f]:
-                pts.append(trimesh.sample.sample_surface(trimesh.Trimesh(v[f], fit.hands.faces(side).cpu().numpy(),
-                                                                         process=False), samples // 2,
+        pts = [trimesh.sample.sample_surface(obj.copy().apply_transform(poses[f]), samples, seed=int(rng.integers(1 << 31)))[0]]
+        for v, faces, shown in hands.values():
+            if shown[f]:
+                pts.append(trimesh.sample.sample_surface(trimesh.Trimesh(v[f], faces, process=False), samples // 2,
                                                          seed=int(rng.integers(1 << 31)))[0])
-        dists.append(surface_accuracy_m(np.concatenate(pts), combined))
-    d = np.concatenate(dists)
-    return {"surface_accuracy_mm_median": float(1000 * np.median(d)), "surface_accuracy_mm_mean": float(1000 * d.mean())}
+        d = surface_accuracy_m(np.concatenate(pts), combined)
+        object_d.append(d[:samples])
+        all_d.append(d)
+    return np.concatenate(object_d), np.concatenate(all_d)
 
 
 # ---- outputs ---------------------------------------------------------------------------------------
@@ -610,4 +621,4 @@ def write_export_group(group, fit: SceneFit, mesh: ObjectMesh, files: Path, run:
 
 
 __all__ = ["HOPG_STAGE", "HopgProfile", "PROFILES", "profile_named", "run_hopg", "build_fit", "evaluate_fit",
-           "object_mesh_from_fit", "surface_accuracy"]
+           "object_mesh_from_fit", "surface_accuracy", "surface_distances"]

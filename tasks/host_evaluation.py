@@ -98,9 +98,10 @@ def _keypoints(side: str, betas: np.ndarray, pose: np.ndarray, trans: np.ndarray
     return out.keypoints.double().numpy()
 
 
-def evaluate_capture(model, capture: Capture, prior: TrainingPrior, views: Sequence[int] | None = None,
+def evaluate_capture(model, capture: Capture, prior: TrainingPrior | None, views: Sequence[int] | None = None,
                      config: InferenceConfig = InferenceConfig(), device: str = "cpu") -> CaptureMetrics:
-    """Run HOST on one capture (optionally a view subset) and score it against gt/."""
+    """Run HOST on one capture (optionally a view subset) and score it against gt/ (baselines
+    only with a ``prior``)."""
     config = dataclasses.replace(config, views=tuple(views) if views is not None else None)
     group = zarr.open_group(zarr.storage.MemoryStore(), mode="w", zarr_format=3)
     run_inference(capture, model, group, config, device=device)

@@ -195,10 +195,11 @@ def run_inference(capture: Capture, model: HOST, group: Any, config: InferenceCo
     def finalise(f: int) -> None:
         a = acc.pop(f)
         probs = a.mean("seg")  # [V, 4, S, S]
+        frame_depth = a.mean("depth").cpu().numpy()
         if consensus is not None:
-            probs = torch.from_numpy(consensus.fuse(probs.cpu().numpy(), a.mean("depth").cpu().numpy()))
+            probs = torch.from_numpy(consensus.fuse(probs.cpu().numpy(), frame_depth))
         masks[f] = probs[:, 3].cpu().numpy()
-        depth[f] = a.mean("depth").cpu().numpy()
+        depth[f] = frame_depth
         seg[f] = probs.cpu().numpy().astype(np.float16)
         labels = probs.argmax(dim=1)  # [V, S, S]
         object_frames[:] += ((labels == 3).flatten(1).sum(1) >= VISIBLE_PIXELS).numpy()

@@ -19,8 +19,8 @@ import trimesh
 from models.hopg.evaluate import pose_errors
 from storage.asset_store import AssetRun
 from storage.capture_store import Capture
-from tasks.gt_predictions import align_to_first_frame, surface_accuracy_m
-from tasks.hopg import _hand_vertices
+from tasks.gt_predictions import align_to_first_frame
+from tasks.hopg import _hand_vertices, surface_distances
 from tasks.hopg_inputs import gt_hands
 
 
@@ -60,55 +60,27 @@ def score_run(run: AssetRun, capture: Capture, truth: Capture, frame_stride: int
     out["object_rotation_err_deg"] = float(np.median(rot))
     out["object_translation_err_mm"] = float(np.median(trans))
     truth_hands, present = gt_hands(truth)
-    true_verts = {s: _hand_vertices(s, *truth_hands[s]) for s in truth_hands}
     pred = {}
     if "hands" in hopg:
         for side in hopg["hands"]:
             h = hopg["hands"][side]
             pred[side] = (np.asarray(h["vertices"][:], np.float64), np.asarray(h["faces"][:]),
                           np.asarray(h["present"][:], bool))
-    errors = [np.linalg.norm(v[shown] - true_verts[s][shown], axis=-1).mean(-1)
-              for s, (v, _, p) in pred.items() if s in true_verts for shown in [p & present[s]] if shown.any()]
+    errors = []
+    for side, (verts, _, shown) in pred.items():
+        if side in truth_hands and (both := shown & present[side]).any():
+            true = _hand_vertices(side, *truth_hands[side])
+            errors.append(np.linalg.norm(verts[both] - true[both], axis=-1).mean(-1))
     if errors:
         out["hand_mpvpe_mm"] = float(1000 * np.mean(np.concatenate(errors)))
     if run.has_stage("export") and "object_mesh" in run.read_stage("export"):
         mesh = run.read_stage("export")["object_mesh"]
         if mesh["vertices"].shape[0]:
-            out.update(_surface_accuracy(trimesh.Trimesh(np.asarray(mesh["vertices"][:]), np.asarray(mesh["faces"][:]),
-                                                         process=False), poses, pred, truth, frame_stride, samples))
+            obj = trimesh.Trimesh(np.asarray(mesh["vertices"][:]), np.asarray(mesh["faces"][:]), process=False)
+            object_d, all_d = surface_distances(obj, poses, pred, truth, frame_stride, samples)
+            out["object_surface_accuracy_mm_median"] = float(1000 * np.median(object_d))
+            out["surface_accuracy_mm_median"] = float(1000 * np.median(all_d))
     return out
-
-
-def _surface_accuracy(obj: trimesh.Trimesh, poses: np.ndarray, hands: dict, truth: Capture, stride: int,
-                      samples: int) -> dict[str, float]:
-    """The paper's Surface Accuracy (as tasks.hopg.surface_accuracy, from stored outputs)."""
-    gt = truth.group["gt"]
-    gt_poses = np.asarray(gt["object_to_world"][:], np.float64)
-    gt_obj = trimesh.Trimesh(np.asarray(gt["object_mesh/vertices"][:]), np.asarray(gt["object_mesh/faces"][:]),
-                             process=False)
-    truth_hands, present = gt_hands(truth)
-    from models.hand import hand_model
-
-    gt_faces = {s: hand_model(s).faces.numpy() for s in truth_hands}
-    gt_verts = {s: _hand_vertices(s, *truth_hands[s]) for s in truth_hands}
-    rng = np.random.default_rng(0)
-    object_d, all_d = [], []
-    for f in range(0, len(poses), stride):
-        parts = [gt_obj.copy().apply_transform(gt_poses[f])]
-        parts += [trimesh.Trimesh(gt_verts[s][f], gt_faces[s], process=False) for s in gt_verts if present[s][f]]
-        combined = trimesh.util.concatenate(parts)
-        pts = trimesh.sample.sample_surface(obj.copy().apply_transform(poses[f]), samples,
-                                            seed=int(rng.integers(1 << 31)))[0]
-        d_obj = surface_accuracy_m(pts, combined)
-        object_d.append(d_obj)
-        all_d.append(d_obj)
-        for side, (v, faces, shown) in hands.items():
-            if shown[f]:
-                hp = trimesh.sample.sample_surface(trimesh.Trimesh(v[f], faces, process=False), samples // 2,
-                                                   seed=int(rng.integers(1 << 31)))[0]
-                all_d.append(surface_accuracy_m(hp, combined))
-    return {"object_surface_accuracy_mm_median": float(1000 * np.median(np.concatenate(object_d))),
-            "surface_accuracy_mm_median": float(1000 * np.median(np.concatenate(all_d)))}
 
 
 __all__ = ["score_run", "JourneyScoreError"]
