@@ -6,7 +6,9 @@ group), and its outputs are compared with the capture's ``gt/`` (depth at the ne
 * mask IoU: object class, and the mean of the left- and right-hand class IoUs (so a model that
   swaps left and right scores low), pixels pooled over all frames and views, at the capture's own
   resolution (labels nearest-upsampled);
-* depth AbsRel: mean |d - d_gt| / d_gt over foreground pixels (hands and object);
+* depth AbsRel: mean |d - d_gt| / d_gt over foreground pixels (hands and object), of the dense
+  map; with stereo also the tracking input's object pixels: the share kept by the geometric filter
+  and their median error, mm;
 * object rotation error within a window: geodesic angle between the predicted and true
   R_{w->w+k} (k >= 1), degrees, mean and median; object translation error: ||t - t_gt||, mm, per window frame;
 * hand MPJPE: the 21 keypoints of the window-averaged hand parameters vs ground truth, mm,
@@ -117,7 +119,8 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
     depth_maps, mask_maps = ground_truth_maps(capture, S, view_ids)  # [V, N, S, S]
     gt_masks, gt_depth = mask_maps.transpose(0, 1).numpy(), depth_maps.transpose(0, 1).numpy()
     labels = np.asarray(group["seg_prob"][:], np.float32).argmax(axis=2)  # [N, V, S, S]
-    depth = np.asarray(group["depth"][:])
+    # With stereo, ``depth`` holds only the pixels several views agree on; the figure is of the dense map.
+    depth = np.asarray(group["depth_dense" if "depth_dense" in group else "depth"][:])
     m = CaptureMetrics(capture.capture_id, len(view_ids))
     # Masks are scored at the capture's resolution (labels nearest-upsampled), where a user uses them.
     full, full_gt = labels, gt_masks
@@ -130,6 +133,13 @@ def score_host_outputs(group: zarr.Group, capture: Capture, prior: TrainingPrior
     m.values["hand_iou"] = float(np.nanmean([_iou(full == c, full_gt == c) for c in (1, 2)]))
     fg = (gt_masks > 0) & (gt_depth > 0)
     m.values["depth_absrel"] = float(np.mean(np.abs(depth[fg] - gt_depth[fg]) / gt_depth[fg]))
+    if "depth_dense" in group:
+        kept_depth = np.asarray(group["depth"][:])
+        obj = (gt_masks == 3) & (gt_depth > 0)
+        kept = obj & (kept_depth > 0)
+        m.values["object_depth_kept"] = float(kept.sum() / max(obj.sum(), 1))
+        if kept.any():
+            m.values["object_depth_err_mm"] = 1000 * float(np.median(np.abs(kept_depth[kept] - gt_depth[kept])))
     if prior is not None:
         m.baselines["depth_absrel"] = float(np.mean(np.abs(prior.depth - gt_depth[fg]) / gt_depth[fg]))
     windows, _ = read_host_predictions(group, capture.capture_id)
@@ -187,6 +197,8 @@ AIMS = {"object_iou": (">=", 0.85), "hand_iou": (">=", 0.85), "depth_absrel": ("
         "rotation_err_deg": ("<=", 5.0), "rotation_err_deg_median": ("<=", 3.0), "translation_err_mm": ("<=", 10.0),
         "mpjpe_mm": ("<=", 15.0)}
 LABELS = {"object_iou": "object mask IoU", "hand_iou": "hand mask IoU (left/right apart)", "depth_absrel": "depth AbsRel (fg)",
+          "object_depth_kept": "object pixels with filtered depth (share)",
+          "object_depth_err_mm": "their depth error, mm (median)",
           "rotation_err_deg": "object rotation err, deg (in window)",
           "rotation_err_deg_median": "object rotation err, deg (in window, median)", "translation_err_mm": "object translation err, mm",
           "mpjpe_mm": "hand MPJPE, mm (world)", "mpjpe_rr_mm": "hand MPJPE, mm (root-relative)"}

@@ -16,6 +16,14 @@ Besides the tracking layout (tasks/tracking_types.py), host/ holds::
     hand_trans   (N, 2, 3)       f4   metres, world
     hand_visible (N, 2)          f4   share of views in which the hand's mask has >= 3 pixels
 
+With ``stereo`` (the default, rigs of 6 or more views) depth is measured, not only predicted:
+tasks/host_stereo.py sweeps each foreground pixel's depth around HOST's guess for the best
+photo-consistency with the neighbouring views, and a geometric filter keeps the pixels on which
+at least three other views agree. Then::
+
+    depth        (N, V, h, w)    f4   the kept pixels' refined depth, 0 elsewhere (tracking's input)
+    depth_dense  (N, V, h, w)    f4   refined depth at every foreground pixel, HOST's elsewhere
+
 With ``consensus`` (rigs of 6 or more views) the class maps are fused across views in 3D before
 they are written (tasks/host_consensus.py); attrs ``consensus`` and ``object_views`` (views in which
 the object was found) record what was done and found.
@@ -40,6 +48,7 @@ from models.host.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from storage.asset_store import AssetRun, AssetStore
 from storage.capture_store import Capture, CaptureError, CaptureStore
 from tasks.host_consensus import ViewConsensus
+from tasks.host_stereo import StereoRefiner
 from tasks.tracking_types import (HOST_STAGE, DepthCameras, TrackingInputError, WindowPredictions,
                                   create_host_group, write_host_windows)
 
@@ -66,6 +75,11 @@ class InferenceConfig:
     held-out captures it moved the mask IoUs by at most 0.015 either way (its views err together,
     not independently) for ~2 s per frame (benchmarks/host_eval.py, RESULTS.md)."""
     consensus_min_views: int = 6
+    stereo: bool = True
+    """Refine depth by a multi-view plane sweep around HOST's own (tasks/host_stereo.py) and keep,
+    in ``depth``, only pixels several views agree on; rigs of ``stereo_min_views`` or more cameras.
+    On held-out captures it took foreground depth AbsRel from 0.046 to 0.021 (RESULTS.md)."""
+    stereo_min_views: int = 6
     min_object_views: int = 3
     """infer_capture fails (the HOST stage, with the count) unless the object is found in at least
     this many views: in a view, the object class covers VISIBLE_PIXELS or more in half its frames."""
@@ -190,6 +204,9 @@ def run_inference(capture: Capture, model: HOST, group: Any, config: InferenceCo
     next_final, peak_acc = 0, 0
 
     consensus = ViewConsensus(runner.cameras) if config.consensus and V >= config.consensus_min_views else None
+    stereo = StereoRefiner(runner.cameras) if config.stereo and V >= config.stereo_min_views else None
+    dense = (group.create_array("depth_dense", shape=(N, V, S, S), chunks=(1, V, S, S), dtype="float32")
+             if stereo is not None else None)
     object_frames = np.zeros(V, np.int64)
 
     def finalise(f: int) -> None:
@@ -199,7 +216,10 @@ def run_inference(capture: Capture, model: HOST, group: Any, config: InferenceCo
         if consensus is not None:
             probs = torch.from_numpy(consensus.fuse(probs.cpu().numpy(), frame_depth))
         masks[f] = probs[:, 3].cpu().numpy()
-        depth[f] = frame_depth
+        if stereo is not None:
+            dense[f], depth[f] = stereo.measure(runner.frame(f), frame_depth, 1.0 - probs[:, 0].cpu().numpy())
+        else:
+            depth[f] = frame_depth
         seg[f] = probs.cpu().numpy().astype(np.float16)
         labels = probs.argmax(dim=1)  # [V, S, S]
         object_frames[:] += ((labels == 3).flatten(1).sum(1) >= VISIBLE_PIXELS).numpy()
@@ -249,9 +269,10 @@ def run_inference(capture: Capture, model: HOST, group: Any, config: InferenceCo
     write_host_windows(group, windows)
     object_views = int((object_frames * 2 >= N).sum())
     group.attrs.update({"source": "host", "image_size": S, "hand_order": ["left", "right"],
-                        "view_ids": runner.views, "consensus": consensus is not None, "object_views": object_views})
+                        "view_ids": runner.views, "consensus": consensus is not None, "stereo": stereo is not None,
+                        "object_views": object_views})
     return {"capture_id": capture.capture_id, "n_frames": N, "n_views": V, "windows": len(starts),
-            "object_views": object_views, "consensus": consensus is not None,
+            "object_views": object_views, "consensus": consensus is not None, "stereo": stereo is not None,
             "window": F, "stride": config.stride, "resolution": S,
             "peak_frames_held": runner.peak_frames_held, "peak_frames_accumulated": peak_acc}
 
