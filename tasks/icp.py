@@ -43,7 +43,11 @@ class IcpConfig:
     min_points: frames with fewer object points are skipped; max_depth_jump_m: neighbours further apart in depth give no
     normal; recentre: re-anchor the model origin to the absolute translations; velocity_translation:
     start ICP at the constant-velocity extrapolation of the last two refined translations (when both
-    were accepted) instead of the PGO translation; the rotation always comes from PGO."""
+    were accepted) instead of the PGO translation; velocity_rotation: then also try ICP from the
+    constant-velocity extrapolation of the whole pose and keep the better registration (fitness,
+    then RMSE): when the window rotations carry no motion (HOST's pose head on an unseen object sat
+    at the identity baseline), the last two refined poses know it, and a 4 deg/frame turn is too
+    far for 10 ICP iterations from the PGO rotation alone (the box journey drifted 12 deg in 16 frames)."""
 
     mask_threshold: float = 0.5
     source_voxel_m: float = 0.004
@@ -62,6 +66,7 @@ class IcpConfig:
     max_depth_jump_m: float = 0.01
     recentre: bool = True
     velocity_translation: bool = True
+    velocity_rotation: bool = True
     fusion: FusionConfig = field(default_factory=FusionConfig)
 
     def to_attrs(self) -> dict:
@@ -222,12 +227,16 @@ def icp_refine(source: ObservationSource, init_poses: np.ndarray, config: IcpCon
     last = -1  # last accepted frame
     first: tuple[np.ndarray, np.ndarray] | None = None  # frame 0's source points and seeding pose
     for f in range(N):
+        candidates: list[np.ndarray] = []  # further ICP starting poses (object_to_world)
         if last >= 0:
             out[f] = init_poses[f] @ np.linalg.inv(init_poses[last]) @ out[last]
-            if config.velocity_translation and last == f - 1 and f >= 2 and accepted[f - 2]:
-                # Translation priors are per-frame noisy (a few mm, more at the ends); the refined
-                # track is smooth, so its constant-velocity extrapolation starts ICP far closer.
-                out[f, :3, 3] = 2 * out[f - 1, :3, 3] - out[f - 2, :3, 3]
+            if last == f - 1 and f >= 2 and accepted[f - 2]:
+                if config.velocity_translation:
+                    # Translation priors are per-frame noisy (a few mm, more at the ends); the refined
+                    # track is smooth, so its constant-velocity extrapolation starts ICP far closer.
+                    out[f, :3, 3] = 2 * out[f - 1, :3, 3] - out[f - 2, :3, 3]
+                if config.velocity_rotation:
+                    candidates.append(out[f - 1] @ np.linalg.inv(out[f - 2]) @ out[f - 1])
         frame = unproject(source.frame(f), cams, rays, config)
         if len(frame.points) < config.min_points:
             flags[f] |= FLAG_NO_POINTS | FLAG_REJECTED
@@ -240,6 +249,12 @@ def icp_refine(source: ObservationSource, init_poses: np.ndarray, config: IcpCon
         else:
             (sub,) = voxel_average(frame.points, config.source_voxel_m)
             reg = _register(_cloud(sub), model.target(), to_canon_init, config)
+            for start in candidates:
+                # A better start only helps ICP converge: the motion it cannot observe (the spin of
+                # a symmetric object) still comes from PGO, below, through to_canon_init.
+                other = _register(_cloud(sub), model.target(), np.linalg.inv(start), config)
+                if (other.fitness, -other.inlier_rmse) > (reg.fitness, -reg.inlier_rmse):
+                    reg = other
             corr = np.asarray(reg.correspondence_set)
             fitness[f], rmse[f] = reg.fitness, reg.inlier_rmse
             to_canon = np.asarray(reg.transformation)

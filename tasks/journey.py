@@ -7,6 +7,12 @@ committed (``track/``, ``hopg/``, ``export/``) and measures it against that trut
 job measures a synthetic capture from the inside: object rotation / translation per frame (median,
 in tracking's canonical frame: R_0 = I), Surface Accuracy (median distance of the predicted object
 and hand surfaces to the true ones, per frame) and hand MPVPE.
+
+Translation is scored in the same gauge as rotation: a template-free track's canonical origin is
+where its fused points put it (re-anchored to HOST's translations), not where the synthetic mesh
+file put its origin. A constant offset o of the origin in the object frame moves every frame's t
+by R_f o, so it is fitted (least squares, like a SLAM trajectory alignment) and reported on its own
+(``canonical_origin_offset_mm``); the translation figures are what remains after it.
 """
 
 from __future__ import annotations
@@ -21,6 +27,16 @@ from storage.asset_store import AssetRun
 from storage.capture_store import Capture
 from tasks.gt_predictions import align_to_first_frame
 from tasks.hopg import _hand_vertices, surface_distances
+
+
+def origin_aligned_errors(estimated: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rotation deg [F], translation mm [F] after the best constant origin offset, that offset [3] m)."""
+    rot, _ = pose_errors(estimated, truth)
+    A = truth[:, :3, :3].reshape(-1, 3)
+    b = (estimated[:, :3, 3] - truth[:, :3, 3]).reshape(-1)
+    offset = np.linalg.lstsq(A, b, rcond=None)[0]
+    residual = estimated[:, :3, 3] - truth[:, :3, 3] - truth[:, :3, :3] @ offset
+    return rot, 1000 * np.linalg.norm(residual, axis=1), offset
 from tasks.hopg_inputs import gt_hands
 
 
@@ -49,16 +65,17 @@ def score_run(run: AssetRun, capture: Capture, truth: Capture, frame_stride: int
         track = run.read_stage("track")
         for key, label in (("object_to_world_pgo", "pgo"), ("object_to_world", "icp")):
             if key in track:
-                rot, trans = pose_errors(np.asarray(track[key][:], np.float64), gt_poses)
+                rot, trans, _ = origin_aligned_errors(np.asarray(track[key][:], np.float64), gt_poses)
                 out[f"object_rotation_err_deg_{label}"] = float(np.median(rot))
                 out[f"object_translation_err_mm_{label}"] = float(np.median(trans))
     if not run.has_stage("hopg"):
         return out
     hopg = run.read_stage("hopg")
     poses = np.asarray(hopg["object_to_world"][:], np.float64)
-    rot, trans = pose_errors(poses, gt_poses)
+    rot, trans, offset = origin_aligned_errors(poses, gt_poses)
     out["object_rotation_err_deg"] = float(np.median(rot))
     out["object_translation_err_mm"] = float(np.median(trans))
+    out["canonical_origin_offset_mm"] = float(1000 * np.linalg.norm(offset))
     truth_hands, present = gt_hands(truth)
     pred = {}
     if "hands" in hopg:

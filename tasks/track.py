@@ -22,6 +22,7 @@ import zarr
 
 from storage.asset_store import AssetRun, AssetStore
 from storage.capture_store import Capture, CaptureError, CaptureStore
+from tasks.frame_registration import RegistrationConfig, register_windows
 from tasks.gt_predictions import (GroundTruthObservations, NoiseModel, canonical_gt_mesh, gt_hand_predictions,
                                   surface_accuracy_m, trajectory_errors, window_predictions_from_gt)
 from tasks.icp import IcpConfig, icp_refine
@@ -38,7 +39,11 @@ MESH_PLY = "object_mesh.ply"  # in files_dir(run)
 @dataclass(frozen=True)
 class TrackConfig:
     """All settings of the stage. window_size / stride only matter for GT-noise predictions;
-    ambiguous_fraction: share of degenerate frames above which the whole track is called ambiguous."""
+    ambiguous_fraction: share of degenerate frames above which the whole track is called ambiguous;
+    frame_registration: when PGO's window rotations come from registering the object's point maps
+    (tasks/frame_registration.py) instead of HOST's pose head: "host" (predictions of the HOST
+    network; on held-out captures PGO went from 25-34 deg to 0.8-2.6 deg median), "always" (also
+    the GT + noise stand-in, whose rotations are noisy truth) or "never"."""
 
     pose_graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     icp: IcpConfig = field(default_factory=IcpConfig)
@@ -46,6 +51,12 @@ class TrackConfig:
     window_size: int = 5
     stride: int = 1
     ambiguous_fraction: float = 0.5
+    frame_registration: str = "host"
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+
+    def __post_init__(self) -> None:
+        if self.frame_registration not in ("host", "always", "never"):
+            raise ValueError(f"frame_registration must be host, always or never, not {self.frame_registration!r}")
 
     def to_attrs(self) -> dict:
         return asdict(self)
@@ -263,7 +274,12 @@ def pose_graph_stage(run: AssetRun, capture: Capture, config: TrackConfig | None
                      host_run: AssetRun | None = None, config_hash: str | None = None) -> dict[str, Any]:
     """PGO over the window predictions of ``host_run`` (default: ``run``) -> ``pgo/`` of ``run``."""
     config = config or TrackConfig()
-    windows, _ = _read_host(host_run or run, capture)
+    source_run = host_run or run
+    windows, dense = _read_host(source_run, capture)
+    source = source_run.read_stage(HOST_STAGE).attrs.get("source", "host")
+    report = None
+    if config.frame_registration == "always" or (config.frame_registration == "host" and source == "host"):
+        windows, report = register_windows(windows, dense, config.icp, config.registration)
     pgo = optimise_pose_graph(windows, config.pose_graph)
     with run.write_stage(PGO_STAGE, config_hash=config_hash) as group:
         arrays = {"object_to_world": pgo.object_to_world, "window_starts": windows.window_starts,
@@ -273,10 +289,14 @@ def pose_graph_stage(run: AssetRun, capture: Capture, config: TrackConfig | None
             arrays["unsupported"] = pgo.unsupported
         for name, value in arrays.items():
             group.create_array(name, data=np.asarray(value))
+        if report is not None:
+            group.create_array("window_registered", data=report.registered)
         group.attrs.update({"initial_error": pgo.initial_error, "final_error": pgo.final_error,
                             "iterations": pgo.iterations, "seconds": pgo.seconds,
-                            "config": asdict(config.pose_graph)})
+                            "config": asdict(config.pose_graph), "frame_registration": report is not None})
     summary = {"pgo_outlier_windows": int(pgo.window_outlier.sum()), "pgo_seconds": pgo.seconds}
+    if report is not None:
+        summary.update({f"registration_{k}": v for k, v in report.summary().items()})
     if capture.has_ground_truth:
         err = trajectory_errors(pgo.object_to_world, _gt_poses(capture))
         summary["pgo_rotation_err_deg_median"] = float(np.median(err["rotation_deg"]))

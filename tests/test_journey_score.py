@@ -21,15 +21,18 @@ def test_track_poses_scored_against_the_truth(tmp_path) -> None:
     poses = align_to_first_frame(np.asarray(truth.group["gt"]["object_to_world"][:], np.float64))
     turned = poses.copy()
     turned[:, :3, :3] = poses[:, :3, :3] @ Rotation.from_rotvec([0.0, 0.0, np.radians(5.0)]).as_matrix()
-    turned[:, :3, 3] += [0.003, 0.0, 0.004]
+    turned[:, :3, 3] += np.array([0.003, 0.0, 0.004]) * np.array([1, -1, 1, -1])[:, None]  # +-5 mm per frame
+    # The canonical origin elsewhere on the object (a constant offset in its frame) is a gauge, not an error.
+    shifted = poses.copy()
+    shifted[:, :3, 3] += poses[:, :3, :3] @ np.array([0.02, -0.01, 0.005])
     run = AssetStore(tmp_path / "assets").create_run("truth")
     with run.write_stage("track") as group:
         group.create_array("object_to_world_pgo", data=turned)
-        group.create_array("object_to_world", data=poses)
+        group.create_array("object_to_world", data=shifted)
     scores = score_run(run, truth, truth)
     assert scores["object_rotation_err_deg_icp"] < 1e-6 and scores["object_translation_err_mm_icp"] < 1e-6
     assert scores["object_rotation_err_deg_pgo"] == pytest.approx(5.0, abs=1e-6)
-    assert scores["object_translation_err_mm_pgo"] == pytest.approx(5.0, abs=1e-6)
+    assert scores["object_translation_err_mm_pgo"] == pytest.approx(5.0, abs=1.0)  # no constant offset absorbs it
     assert "object_rotation_err_deg" not in scores  # no hopg/ yet: nothing claimed for it
     with pytest.raises(JourneyScoreError, match=r"'truth' has 3 views x 4 frames, the truth 'other' 4 x 4"):
         score_run(run, truth, other)
@@ -51,4 +54,5 @@ def test_exact_assets_have_zero_surface_accuracy(tmp_path) -> None:
         mesh.create_array("faces", data=np.asarray(gt["object_mesh/faces"][:]))
     scores = score_run(run, truth, truth, frame_stride=1, samples=500)
     assert scores["object_rotation_err_deg"] < 1e-6 and scores["object_translation_err_mm"] < 1e-6
+    assert scores["canonical_origin_offset_mm"] < 1e-6
     assert scores["object_surface_accuracy_mm_median"] < 1e-3 and scores["surface_accuracy_mm_median"] < 1e-3
