@@ -4,13 +4,15 @@ Captures never trained on (their seeds lie outside every training range), 21 vie
 96 px (the batch captures' size), synthesised into HOSTPG_HOME when missing: procedural objects
 (``--seeds``), and objects loaded from mesh files unlike the procedural library (the example
 meshes that ship with pyvista: a nut, an ant, an airplane; ``--mesh-seeds``). Each model runs the
-production sliding-window inference, with the multi-view consensus (tasks/host_consensus.py) and
-without it; tasks/host_evaluation.py scores it. Columns: the model shipped before (``--before``,
-e.g. a checkpoint taken from git), the model under test without and with consensus, the trivial
-baseline (no image evidence) and the aim of the HOST issue.
+production sliding-window inference; tasks/host_evaluation.py scores it. Columns: the model
+shipped before (``--before``, e.g. a checkpoint taken from git), the model under test with the
+network's own depth (stereo off) and with production's multi-view stereo refinement
+(tasks/host_stereo.py, the default), optionally also with the class-map consensus
+(tasks/host_consensus.py, ``--consensus``), the trivial baseline (no image evidence) and the aim
+of the HOST issue.
 
 Usage: python benchmarks/host_eval.py [--model PATH] [--before PATH] [--seeds 9003-9007]
-       [--mesh-seeds 9500-9502] [--train-seeds 1000-1027 --train-prefix train] [--quick]
+       [--mesh-seeds 9500-9502] [--train-seeds 1000-1027 --train-prefix train] [--consensus] [--quick]
 ``--quick`` scores one procedural and one mesh capture and appends nothing to RESULTS.md.
 """
 
@@ -40,13 +42,13 @@ def mesh_capture(store, seed: int, index: int):
     return write_synthetic_capture(store, SynthConfig(views=21, frames=16, size=96, seed=seed, object=str(path)), cid)
 
 
-def evaluate(model_path: Path, captures, prior, consensus: bool) -> dict[str, dict[str, float]]:
+def evaluate(model_path: Path, captures, prior, consensus: bool, stereo: bool = True) -> dict[str, dict[str, float]]:
     from models.host.checkpoint import load_checkpoint
     from tasks.host_evaluation import evaluate_capture, summarise
     from tasks.host_inference import InferenceConfig
 
     model = load_checkpoint(model_path)
-    config = InferenceConfig(consensus=consensus)
+    config = InferenceConfig(consensus=consensus, stereo=stereo)
     return summarise([evaluate_capture(model, c, prior, config=config) for c in captures])
 
 
@@ -65,6 +67,7 @@ def main() -> None:
     parser.add_argument("--mesh-seeds", default="9500-9502")
     parser.add_argument("--train-seeds", default="1000-1027")
     parser.add_argument("--train-prefix", default="train")
+    parser.add_argument("--consensus", action="store_true", help="also a column with the class-map consensus")
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
 
@@ -81,13 +84,16 @@ def main() -> None:
     started = time.perf_counter()
     columns: list[tuple[str, dict, dict]] = []
     if args.before is not None:
-        columns.append(("before (shipped until now)", evaluate(args.before, held, prior, False),
-                        evaluate(args.before, meshes, prior, False)))
-    columns.append(("this model, per view", evaluate(args.model, held, prior, False),
+        columns.append(("before (shipped until now)", evaluate(args.before, held, prior, False, False),
+                        evaluate(args.before, meshes, prior, False, False)))
+    columns.append(("network depth (stereo off)", evaluate(args.model, held, prior, False, False),
+                    evaluate(args.model, meshes, prior, False, False)))
+    columns.append(("+ multi-view stereo (default)", evaluate(args.model, held, prior, False),
                     evaluate(args.model, meshes, prior, False)))
-    columns.append(("this model + consensus", evaluate(args.model, held, prior, True),
-                    evaluate(args.model, meshes, prior, True)))
-    keys = ["object_iou", "hand_iou", "depth_absrel", "rotation_err_deg_median", "rotation_err_deg",
+    if args.consensus:
+        columns.append(("+ stereo + consensus", evaluate(args.model, held, prior, True),
+                        evaluate(args.model, meshes, prior, True)))
+    keys = ["object_iou", "hand_iou", "depth_absrel", "object_depth_kept", "object_depth_err_mm", "rotation_err_deg_median", "rotation_err_deg",
             "translation_err_mm", "mpjpe_mm", "mpjpe_rr_mm"]
     header = ["figure"] + [name for name, _, _ in columns] + ["trivial baseline", "aim", "met (last column)"]
     rows = []
