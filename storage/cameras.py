@@ -6,6 +6,7 @@ pixels, distortion as OpenCV's 5-vector (k1, k2, p1, p2, k3), metres.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -34,6 +35,15 @@ def pixel_rays(K: np.ndarray, dist: np.ndarray, width: int, height: int) -> np.n
 
 class CalibrationError(ValueError):
     """A calibration that cannot be used; the message names the file and the camera."""
+
+
+def check_fps(fps: float, source: str) -> float:
+    """``fps`` if it is a positive finite frame rate, else CalibrationError naming ``source``.
+
+    A negative, zero or non-finite rate would become a capture whose timeline means nothing."""
+    if not math.isfinite(fps) or fps <= 0:
+        raise CalibrationError(f"{source}: fps is {fps:g}; a frame rate must be a positive finite number")
+    return fps
 
 
 @dataclass
@@ -94,7 +104,9 @@ class CameraRig:
         return self.world_to_cam[:, 2, :3].copy()
 
     def validate(self, source: str) -> None:
-        """Refuse non-finite or non-rigid extrinsics, bad K, bad distortion, bad sizes."""
+        """Refuse non-finite or non-rigid extrinsics, bad K, bad distortion, bad sizes, a bad fps."""
+        if self.fps is not None:
+            check_fps(self.fps, source)
         if len(set(self.names)) != len(self.names):
             dupes = sorted({n for n in self.names if self.names.count(n) > 1})
             raise CalibrationError(f"{source}: duplicate camera names {dupes}")

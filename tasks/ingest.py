@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from storage.calibration import read_calibration
-from storage.cameras import CalibrationError, CameraRig
-from storage.capture_store import CaptureError, CaptureStore, CaptureSummary, sanitize_capture_id
+from storage.cameras import CalibrationError, CameraRig, check_fps
+from storage.capture_store import CaptureError, CaptureStore, CaptureSummary, check_capture_id, sanitize_capture_id
 from storage.manifest import Manifest
 from tasks.frame_sources import FrameSource, SourceError, SourceInfo, find_sources
 
@@ -141,6 +141,11 @@ def _plan(landing: Path, capture_id: str | None, trim: bool, fps: float | None,
     if len(video_fps) > 1 and max(video_fps) - min(video_fps) > FPS_TOLERANCE * max(video_fps):
         listing = ", ".join(f"{media[n]} {i.fps:g}" for n, i in infos.items() if i.fps)
         raise IngestError(f"videos are not synchronised: frame rates differ ({listing})")
+    if fps is not None:
+        try:
+            check_fps(fps, "--fps")
+        except CalibrationError as exc:
+            raise IngestError(str(exc)) from exc
     chosen = fps or rig.fps or (video_fps.pop() if video_fps else None)
     if chosen is None:
         raise IngestError(f"{landing}: frame rate unknown: put 'fps' in calibration.json or pass --fps")
@@ -208,7 +213,10 @@ def ingest_capture(landing: Path, store: CaptureStore, manifest: Manifest | None
     """
     landing = Path(landing).resolve()
     started = time.perf_counter()
-    cid = capture_id or sanitize_capture_id(landing.name)
+    try:  # refused before anything is read or recorded: no manifest row can carry an invalid id
+        cid = check_capture_id(capture_id) if capture_id is not None else sanitize_capture_id(landing.name)
+    except CaptureError as exc:
+        raise IngestError(f"--id: {exc}") from exc
     try:
         plan = plan_ingest(landing, cid, trim=trim, fps=fps)
         if store.exists(cid):

@@ -1,6 +1,7 @@
 """The hostpg command line, as a user runs it."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -67,6 +68,29 @@ def test_ingest_info_and_ls(home: Path, tmp_path: Path) -> None:
     assert "no calibration found" in rows["rig-b"]["failure_reason"]
     table = runner.invoke(app, ["ls", "--failed"])
     assert "rig-b" in table.output and "rig-a" not in table.output
+
+
+def _fps_minus_5(folder: Path) -> None:
+    doc = json.loads((folder / "calibration.json").read_text())
+    doc["fps"] = -5
+    (folder / "calibration.json").write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize("damage, args, message", [
+    (None, ["--id", "../../x"], "error: ingest refused: --id: invalid capture id '../../x': use letters, digits"),
+    (_fps_minus_5, [], "calibration.json: fps is -5; a frame rate must be a positive finite number"),
+], ids=["bad-id", "negative-fps"])
+def test_ingest_refusals_are_one_line_without_a_traceback(tmp_path: Path, damage, args: list[str],
+                                                          message: str) -> None:
+    folder, _, _ = make_landing(tmp_path / "rig")
+    if damage is not None:
+        damage(folder)
+    done = subprocess.run([sys.executable, "-m", "flows.cli", "ingest", str(folder), *args], capture_output=True,
+                          text=True, cwd=Path(__file__).resolve().parents[1],
+                          env={**os.environ, "HOSTPG_HOME": str(tmp_path / "home")})
+    assert done.returncode == 1, done.stderr
+    assert done.stderr.count("\n") == 1 and message in done.stderr and "Traceback" not in done.stderr, done.stderr
+    assert done.stdout == ""
 
 
 def test_info_on_unknown_capture_lists_the_valid_ones(home: Path) -> None:

@@ -78,6 +78,15 @@ def _edit_calibration(folder: Path, edit) -> None:
     path.write_text(json.dumps(doc))
 
 
+def _set_fps(fps: float):
+    def edit(folder: Path) -> None:
+        path = folder / "calibration.json"
+        doc = json.loads(path.read_text())
+        doc["fps"] = fps  # json writes NaN / Infinity, and Python's json (like many rigs' tools) reads them
+        path.write_text(json.dumps(doc))
+    return edit
+
+
 def _garbage_video(folder: Path) -> None:
     (folder / "videos" / "cam01.mp4").write_bytes(os.urandom(4096))
 
@@ -113,10 +122,14 @@ REFUSALS = [
     ("frames", lambda f: (f / "frames" / "cam00" / "000003.png").write_bytes(b"not a png"), r"frames/cam00/000003.png: unreadable image"),
     ("frames", lambda f: (f / "frames" / "cam00" / "000003.png").unlink(), r"frames/cam00: frames missing from the sequence: 3"),
     ("frames", lambda f: (f / "calibration.json").unlink(), r"no calibration found"),
+    ("frames", _set_fps(-5), r"calibration.json: fps is -5; a frame rate must be a positive finite number"),
+    ("frames", _set_fps(0), r"calibration.json: fps is 0; a frame rate must be a positive"),
+    ("frames", _set_fps(float("nan")), r"calibration.json: fps is nan; a frame rate must be a positive"),
+    ("frames", _set_fps(float("inf")), r"calibration.json: fps is inf; a frame rate must be a positive"),
 ]
 
 
-@pytest.mark.parametrize("media, damage, message", REFUSALS, ids=[r[2][:40] for r in REFUSALS])
+@pytest.mark.parametrize("media, damage, message", REFUSALS, ids=[r[2][:52] for r in REFUSALS])
 def test_bad_landing_is_refused_recorded_and_leaves_no_capture(tmp_path: Path, media, damage, message) -> None:
     folder, _, _ = make_landing(tmp_path / "land", media=media)
     damage(folder)
@@ -165,3 +178,22 @@ def test_killed_ingest_leaves_nothing_valid_and_a_rerun_succeeds(tmp_path: Path)
     assert store.list() == ["big"]
     assert list(store.tmp_dir.iterdir()) == []  # ... and the re-run removed it
     np.testing.assert_array_equal(store.open("big").chunk(0, 200), frames)
+
+
+@pytest.mark.parametrize("fps", [-5.0, 0.0])
+def test_a_bad_fps_option_is_refused(tmp_path: Path, fps: float) -> None:
+    folder, _, _ = make_landing(tmp_path / "land")
+    store, _ = stores(tmp_path)
+    with pytest.raises(IngestError, match=f"--fps: fps is {fps:g}; a frame rate must be a positive finite number"):
+        ingest_capture(folder, store, capture_id="cap", fps=fps)
+    assert store.list() == []
+
+
+@pytest.mark.parametrize("capture_id", ["../../x", "/abs", "", "a/b", ".hidden"])
+def test_an_invalid_capture_id_is_refused_before_anything_is_written(tmp_path: Path, capture_id: str) -> None:
+    folder, _, _ = make_landing(tmp_path / "land")
+    store, manifest = stores(tmp_path)
+    with pytest.raises(IngestError, match=r"^--id: invalid capture id .*: use letters, digits"):
+        ingest_capture(folder, store, manifest, capture_id=capture_id)
+    assert store.list() == [] and manifest.rows() == []
+    assert not (tmp_path / "x").exists() and not (tmp_path.parent / "x").exists()
