@@ -3,7 +3,9 @@
 The data root is written by hand (batch record, manifest rows, asset runs with thumbnails and
 quality checks, two tiny synthetic captures for object names): no pipeline runs. It holds two
 succeeded sequences, a failed one (its reason contains HTML), a running one whose capture is
-missing from the store, and a queued one.
+missing from the store, and a queued one. Outside the batch, real ingest stored one landing folder
+(pending) and refused another (its calibration says -5 fps), and one capture is processed alone
+(`hostpg run`), its HOPG job at step 12 of 60.
 """
 
 from __future__ import annotations
@@ -26,7 +28,11 @@ from storage.batches import BatchRecord
 from storage.capture_store import CaptureStore
 from storage.manifest import Manifest
 from storage.settings import get_settings
+from tasks.hopg_progress import HopgProgress, ProgressWriter, progress_file_of
+from tasks.ingest import IngestError, ingest_capture
 from tasks.synth.capture import SynthConfig, write_synthetic_capture
+
+from conftest import make_landing
 
 CHROMIUM = Path("/usr/bin/chromium")
 DOCS = Path(__file__).resolve().parents[1] / "docs"
@@ -109,6 +115,7 @@ def build_home(root: Path):
     _run(assets, "cap-run", "run-cap-run", running, {"host_inference": 1.0}, thumbs=())
     manifest.update("cap-run", "run-cap-run", kind="run", stage_states=running, stage_timings={"host_inference": 1.0})
     record.capture_started("cap-run", "run-cap-run", "mlflow-cap-run")
+    build_loose_captures(settings, captures, assets, manifest)
     # spread the timeline over ten minutes, as a real batch would
     start = datetime.now(timezone.utc) - timedelta(minutes=10)
     record.data["created_at"] = start.isoformat()
@@ -116,6 +123,31 @@ def build_home(root: Path):
         point["at"] = (start + timedelta(minutes=3 + 2 * i)).isoformat()
     record.save()
     return settings
+
+
+HOPG_RUNNING = {"host_inference": "succeeded", "pose_graph": "succeeded", "icp": "succeeded", "hopg": "running"}
+
+
+def hopg_at(assets: AssetStore, cid: str, run_id: str, step: int, total: int = 60) -> None:
+    """The live record a HOPG job at ``step`` writes (tasks.hopg_progress), written now."""
+    ProgressWriter(progress_file_of(assets.path(cid, run_id)), total).write(
+        HopgProgress(step=step, total=total, loss=0.0412, seconds_left=65.0, updated_at=datetime.now().timestamp()))
+
+
+def build_loose_captures(settings, captures: CaptureStore, assets: AssetStore, manifest: Manifest) -> None:
+    """Captures in no batch: one ingested (pending), one refused at ingest, one processed alone."""
+    landing = settings.home.parent / "landing"
+    good, _, _ = make_landing(landing / "cap-new")
+    ingest_capture(good, captures, manifest)
+    bad, _, _ = make_landing(landing / "cap-refused")
+    doc = json.loads((bad / "calibration.json").read_text())
+    (bad / "calibration.json").write_text(json.dumps({**doc, "fps": -5}))
+    with pytest.raises(IngestError):
+        ingest_capture(bad, captures, manifest)
+    write_synthetic_capture(captures, SynthConfig(views=3, frames=2, size=24, seed=2, hands=0, object="box"), "cap-solo")
+    _run(assets, "cap-solo", "run-solo", HOPG_RUNNING, {"host_inference": 1.0}, thumbs=())
+    manifest.update("cap-solo", "run-solo", kind="run", stage_states=HOPG_RUNNING, stage_timings={"host_inference": 1.0})
+    hopg_at(assets, "cap-solo", "run-solo", 12)
 
 
 @pytest.fixture(scope="module")
@@ -238,6 +270,61 @@ def test_the_page_reloads_itself_when_the_batch_moves(home_settings, server, bro
     assert page.locator("#tile-cap-late").get_attribute("data-state") == "queued"
     record.capture_started("cap-late", None, None)
     page.wait_for_selector("#tile-cap-late[data-state=running]", timeout=10_000)
+    page.close()
+
+
+def test_the_front_page_lists_captures_in_no_batch_with_their_reason_and_time(home_settings, server, browser,
+                                                                              shots: Path) -> None:
+    rows = {(r["capture_id"], r["run_id"]): r for r in Manifest(home_settings.manifest_dir).rows()}
+    refused_at = rows[("cap-refused", "")]["updated_at"].astimezone(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    ingested_at = rows[("cap-new", "")]["updated_at"].astimezone(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    reason = rows[("cap-refused", "")]["failure_reason"]
+    assert reason.startswith("ingest: ") and "calibration.json: fps is -5" in reason
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.goto(server.url)
+    listed = {r.get_attribute("id"): r.get_attribute("data-state") for r in page.locator("#captures tr[id]").all()}
+    assert listed == {"capture-cap-new": "pending", "capture-cap-refused": "refused", "capture-cap-solo": "running"}
+    refused = page.locator("#capture-cap-refused")
+    assert refused.locator(".reason").inner_text() == reason and f"refused {refused_at}" in refused.inner_text()
+    pending = page.locator("#capture-cap-new").inner_text()
+    assert f"ingested {ingested_at}" in pending and "4 views × 6 frames · 64×48 · 30 fps" in pending
+    assert BATCH in page.locator("main").inner_text()  # the batches are still listed above
+    page.screenshot(path=str(shots / "dashboard_captures.png"), full_page=True)
+
+    page.locator("#capture-cap-refused a").click()
+    page.wait_for_url("**/capture/cap-refused")
+    assert page.locator("#reason").inner_text() == reason
+    assert refused_at in page.locator("#capture-info").inner_text()
+    assert "docs/own-capture.md" in page.locator("#next").inner_text()
+
+    page.goto(server.url)
+    page.locator("#capture-cap-new a").click()
+    page.wait_for_url("**/capture/cap-new")
+    info = page.locator("#capture-info").inner_text()
+    assert "pending" in info and ingested_at in info and str(home_settings.home.parent / "landing" / "cap-new") in info
+    assert "hostpg run cap-new" in page.locator("#next").inner_text()
+
+    page.goto(f"{server.url}/capture/cap-solo")  # processed alone: its run as a batch detail view shows it
+    assert page.locator("#progress-cap-solo").inner_text().startswith("HOPG step 12/60 · loss 0.0412 · 1 min 05 s")
+    assert "hopg" in page.locator("#stages").inner_text() and "box" in page.locator("#capture-info").inner_text()
+    page.close()
+
+
+def test_a_running_hopg_job_shows_its_step_count_on_its_tile(home_settings, server, browser,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dashboard_render, "REFRESH_S", 0.3)
+    assets = AssetStore(home_settings.assets_dir)
+    _run(assets, "cap-hopg", "run-hopg", HOPG_RUNNING, {"host_inference": 1.0}, thumbs=())
+    hopg_at(assets, "cap-hopg", "run-hopg", 12)
+    record = BatchRecord.create(home_settings.batches_dir, "hopg-batch", ["cap-hopg"], {}, None, None, None)
+    record.capture_started("cap-hopg", "run-hopg", None)
+    page = browser.new_page()
+    page.goto(f"{server.url}/batch/hopg-batch")
+    assert page.locator("#progress-cap-hopg").inner_text().startswith("HOPG step 12/60 · loss 0.0412")
+    hopg_at(assets, "cap-hopg", "run-hopg", 30)  # the job moves on: the page reloads itself
+    page.wait_for_selector("#progress-cap-hopg >> text=30/60", timeout=10_000)
+    page.goto(server.url)
+    assert page.locator("#capture-cap-hopg").count() == 0  # in a batch now: not among the loose captures
     page.close()
 
 

@@ -2,10 +2,13 @@
 
 Routes (GET only; every other method gets 405):
 
-* ``/``                                 the batches, newest first
+* ``/``                                 the batches, newest first; then the captures in no batch
+                                        (ingested and pending, refused at ingest, processed alone)
 * ``/batch/<name>``                     one tile per sequence (``?state=failed``, ``?object=mug``)
 * ``/batch/<name>/capture/<capture_id>`` one sequence: stages, metrics, quality checks, media
-* ``/api/batches``, ``/api/batch/<name>`` the same as JSON (pages poll the latter to auto-refresh)
+* ``/capture/<capture_id>``              one capture in no batch: what ingest recorded, its newest run
+* ``/api/batches``, ``/api/batch/<name>``, ``/api/captures`` the same as JSON (pages poll the
+                                        batch one to auto-refresh)
 * ``/files/<path under HOSTPG_HOME>``    thumbnails, preview videos, exported files
 
 Files are served from the asset store only (``HOSTPG_HOME/assets``): the path is decoded once,
@@ -28,9 +31,11 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, unquote, urlsplit
 
+from flows.dashboard.captures import loose_capture, loose_captures
 from flows.dashboard.data import DashboardData, NotFound
 from flows.dashboard.render import (Links, batch_json, render_batch, render_capture, render_error,
                                     render_index)
+from flows.dashboard.render_captures import captures_json, captures_section, render_loose_capture
 from storage.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -40,6 +45,7 @@ CHUNK = 1 << 16
 BATCH = re.compile(r"/batch/([^/]+)/?")
 CAPTURE = re.compile(r"/batch/([^/]+)/capture/([^/]+)/?")
 API_BATCH = re.compile(r"/api/batch/([^/]+)/?")
+LOOSE = re.compile(r"/capture/([^/]+)/?")
 HTML, JSON = "text/html; charset=utf-8", "application/json"
 
 
@@ -87,11 +93,17 @@ class Dashboard:
         path, query = parts.path, parse_qs(parts.query)
         try:
             if path == "/":
-                return self._html(render_index(self.data.batches(), self.links))
+                loose = loose_captures(self.data)
+                return self._html(render_index(self.data.batches(), self.links, captures_section(loose, self.links),
+                                               captures_move=any(e.state == "running" for e in loose)))
             if path.startswith("/files/"):
                 return self._file(path[len("/files/"):])
             if path == "/api/batches":
                 return self._json(self.data.batches())
+            if path == "/api/captures":
+                return self._json([captures_json(e, self.links) for e in loose_captures(self.data)])
+            if m := LOOSE.fullmatch(path):
+                return self._html(render_loose_capture(loose_capture(self.data, unquote(m[1])), self.links))
             if m := API_BATCH.fullmatch(path):
                 return self._json(batch_json(self.data.batch(unquote(m[1])), self.links))
             if m := CAPTURE.fullmatch(path):

@@ -28,6 +28,7 @@ from storage.batches import BatchError, list_batches, read_batch
 from storage.capture_store import CAPTURE_SCHEMA, CaptureStore
 from storage.manifest import Manifest, ManifestError
 from storage.settings import Settings
+from tasks.hopg_progress import HopgProgress, progress_file_of, read_progress
 
 log = logging.getLogger(__name__)
 
@@ -158,6 +159,7 @@ class Sequence:
     info: dict[str, Any] = field(default_factory=dict)  # views, frames, size, model version
     problems: list[str] = field(default_factory=list)  # why something is missing
     checks: list[dict[str, Any]] | None = None  # quality checks (detail view only)
+    progress: HopgProgress | None = None  # the HOPG job's live record, while it runs
     mlflow_url: str | None = None
     prefect_url: str | None = None
 
@@ -252,11 +254,19 @@ class DashboardData:
             record = read_batch(self.settings.batches_dir, name)
         except BatchError as exc:
             raise NotFound(str(exc)) from exc
+        return self.view_of(record, name, self.rows(), checks_of)
+
+    def rows(self) -> dict[tuple[str, str], dict[str, Any]]:
+        """The manifest's rows, or none when it cannot be read (the pages still show what they can)."""
         try:
-            rows = self.manifest.rows()
-        except Exception as exc:  # the page still lists the sequences
+            return self.manifest.rows()
+        except Exception as exc:
             log.warning("dashboard: manifest unreadable: %s", exc)
-            rows = {}
+            return {}
+
+    def view_of(self, record: dict[str, Any], name: str, rows: dict[tuple[str, str], dict[str, Any]],
+                checks_of: Collection[str] = ()) -> BatchView:
+        """A batch record (or one made up for a capture outside batches) joined with the manifest and runs."""
         exp = record.get("mlflow_experiment_id")
         sequences = list(self.pool.map(
             lambda item: self._sequence(record, item[0], item[1], rows, exp, with_checks=item[1] in checks_of),
@@ -353,6 +363,8 @@ class DashboardData:
                 seq.video = path
         seq.thumbnails = dict(sorted(seq.thumbnails.items(), key=lambda kv: (
             list(THUMBNAILS).index(kv[0]) if kv[0] in THUMBNAILS else len(THUMBNAILS), kv[0])))
+        if seq.stage_states.get("hopg") == "running":
+            seq.progress = read_progress(progress_file_of(run_path))
         if with_checks:
             seq.checks = self._checks(seq, run_path)
 
@@ -367,18 +379,22 @@ class DashboardData:
             return None
 
     def _object_name(self, cid: str, problems: list[str]) -> str | None:
+        return self.capture_attrs(cid, problems).get("object_name")
+
+    def capture_attrs(self, cid: str, problems: list[str]) -> dict[str, Any]:
+        """The capture group's attributes (cached); {} with the problem named when it cannot be read."""
         try:
             path = self.captures.path(cid)
             attrs = self._attrs.get(path, group_attrs, stamp_of=path / "zarr.json")
         except FileNotFoundError:
             problems.append(f"capture {cid} is not in the capture store")
-            return None
+            return {}
         except (OSError, ValueError) as exc:
             problems.append(f"capture {cid} unreadable: {exc}")
-            return None
+            return {}
         if attrs.get("schema") != CAPTURE_SCHEMA or not attrs.get("complete"):
             problems.append(f"capture {cid} is not a complete {CAPTURE_SCHEMA} group")
-        return attrs.get("object_name")
+        return attrs
 
 
 def group_attrs(path: Path) -> dict[str, Any]:

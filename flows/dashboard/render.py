@@ -14,12 +14,14 @@ import html
 import json
 import math
 import os
+from dataclasses import asdict
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
 from flows.dashboard.data import SEQUENCE_STATES, STAGES, THUMBNAILS, BatchView, Sequence, parse_time
+from tasks.hopg_progress import describe
 
 REFRESH_S = 5
 IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".gif": "image/gif",
@@ -64,6 +66,10 @@ class Links:
 
     def api(self, batch: str) -> str:
         return f"/api/batch/{quote(batch)}"
+
+    def loose(self, capture_id: str) -> str:
+        """The detail page of a capture in no batch."""
+        return f"/capture/{quote(capture_id)}"
 
 
 # ---- formatting -----------------------------------------------------------------------------------
@@ -152,6 +158,8 @@ dl.metrics dt{color:#6e7781}dl.metrics dd{margin:0;font-variant-numeric:tabular-
 .links{font-size:12px;color:#6e7781}.big img{max-width:320px;max-height:320px;background:#eaeef2}
 .big{display:flex;gap:10px;flex-wrap:wrap}.big figure{margin:0}.big figure img{width:240px;height:auto}
 tr.failed td{background:#ffebe9}svg text{font-size:11px;fill:#57606a}
+.progress{font-size:12px;margin:4px 0;color:var(--run)}.badge.refused{background:var(--bad)}
+#captures td:first-child,#captures td.when{white-space:nowrap}
 details.seq{background:#fff;border:1px solid var(--line);border-radius:6px;padding:6px 10px;margin:6px 0}
 """
 
@@ -173,12 +181,18 @@ def json_script(element_id: str, value: Any) -> str:
 
 
 # ---- the batch list -------------------------------------------------------------------------------
-def render_index(records: list[dict[str, Any]], links: Links) -> str:
-    """Every batch, newest first, with its counts (from the records alone: cheap)."""
+def render_index(records: list[dict[str, Any]], links: Links, captures: str = "", captures_move: bool = False) -> str:
+    """Every batch, newest first, with its counts (from the records alone: cheap), then ``captures``
+    (the section of captures in no batch); ``captures_move``: one of them is running."""
+    refresh = any(r.get("state") == "running" for r in records) or captures_move
+    script = f"<script>setTimeout(() => location.reload(), {REFRESH_S * 1000:.0f});</script>" if refresh else ""
+    return page("hostpg batches", batches_table(records, links) + captures, script, refresh=refresh)
+
+
+def batches_table(records: list[dict[str, Any]], links: Links) -> str:
     if not records:
-        body = ('<h1>Batches</h1><p class="muted">No batch yet. Start one with '
+        return ('<h1>Batches</h1><p class="muted">No batch yet. Start one with '
                 '<code>hostpg batch pending</code>; its record appears here.</p>')
-        return page("hostpg batches", body)
     rows = []
     for rec in records:
         total = len(rec.get("captures") or [])
@@ -192,12 +206,9 @@ def render_index(records: list[dict[str, Any]], links: Links) -> str:
             f'<td>{esc(fmt_time(rec.get("updated_at")))}</td><td class="num">{total}</td><td class="num">{running}</td>'
             f'<td class="num">{len(done)}</td><td class="num">{len(done) - ok}</td><td>{fmt_rate(ok, len(done))}</td>'
             f'<td><div class="bar" title="{pct:.0f} % finished"><span style="width:{pct:.1f}%"></span></div></td></tr>')
-    body = ("<h1>Batches</h1><table><tr><th>batch</th><th>state</th><th>created</th><th>updated</th>"
+    return ("<h1>Batches</h1><table><tr><th>batch</th><th>state</th><th>created</th><th>updated</th>"
             "<th>sequences</th><th>running</th><th>finished</th><th>failed</th><th>success rate</th>"
             "<th>progress</th></tr>" + "".join(rows) + "</table>")
-    refresh = any(r.get("state") == "running" for r in records)
-    script = f"<script>setTimeout(() => location.reload(), {REFRESH_S * 1000:.0f});</script>" if refresh else ""
-    return page("hostpg batches", body, script, refresh=refresh)
 
 
 # ---- the batch page -------------------------------------------------------------------------------
@@ -271,6 +282,16 @@ def stage_text(seq: Sequence) -> str:
     return "waiting for its turn"
 
 
+def hopg_progress(seq: Sequence) -> str:
+    """The running HOPG job's step count, loss and time left (its live record), with a bar."""
+    p = seq.progress
+    if p is None or seq.state != "running":
+        return ""
+    pct = 100 * min(p.step / p.total, 1.0) if p.total else 0
+    return (f'<div class="progress" id="progress-{esc(seq.capture_id)}">HOPG step <b>{p.step}/{p.total}</b> · '
+            f'{esc(describe(p))}<div class="bar"><span style="width:{pct:.1f}%"></span></div></div>')
+
+
 def tile(view: BatchView, seq: Sequence, links: Links, hidden: bool) -> str:
     wait = {"queued": "queued", "running": "not yet"}.get(seq.state, "none")
     stage = stage_text(seq)
@@ -283,7 +304,7 @@ def tile(view: BatchView, seq: Sequence, links: Links, hidden: bool) -> str:
             f'data-object="{esc(seq.object_name or "unknown")}" data-href="{esc(href)}"{" hidden" if hidden else ""}>'
             f'<div class="head"><a class="cid" href="{esc(href)}">{esc(seq.capture_id)}</a>{badge(seq.state)}</div>'
             f'<div class="muted">{esc(seq.object_name or "unknown object")} · {stage}</div>{stage_strip(seq)}'
-            f"{thumbs(seq, links, wait)}{reason}{problems}"
+            f"{hopg_progress(seq)}{thumbs(seq, links, wait)}{reason}{problems}"
             + (f'<dl class="metrics">{metrics}</dl>' if metrics else "")
             + f'<div class="links">Prefect {prefect_link(view, seq)}'
             f' · MLflow {link_or_id(seq.mlflow_url, seq.mlflow_run_id, "run")}</div></article>')
@@ -443,7 +464,7 @@ def exports_list(seq: Sequence, links: Links) -> str:
 def sequence_body(view: BatchView, seq: Sequence, links: Links, media: bool = True) -> str:
     reason = f'<p class="reason" id="reason">{esc(seq.failure_reason)}</p>' if seq.failure_reason else ""
     problems = "".join(f'<p class="problems">{esc(p)}</p>' for p in seq.problems)
-    return (f'{reason}{problems}<div class="big"><div>{info_table(view, seq)}</div>'
+    return (f'{reason}{problems}{hopg_progress(seq)}<div class="big"><div>{info_table(view, seq)}</div>'
             f"<div><h2>Stages</h2>{stage_table(seq)}</div></div>"
             + (f"<h2>Thumbnails</h2>{media_section(seq, links)}" if media else "")
             + f"<h2>Quality checks</h2>{checks_table(seq)}<h2>Metrics</h2>{metrics_table(seq)}"
@@ -495,14 +516,15 @@ def sequence_json(view: BatchView, seq: Sequence, links: Links) -> dict[str, Any
         "video": links.file(seq.video) if seq.video else None, "problems": seq.problems,
         "mlflow_run_id": seq.mlflow_run_id, "mlflow_url": seq.mlflow_url, "prefect_url": seq.prefect_url,
         "started_at": seq.started_at, "finished_at": seq.finished_at,
+        "progress": asdict(seq.progress) if seq.progress else None,
         "detail_url": links.capture(view.name, seq.capture_id)})
 
 
 def batch_version(view: BatchView) -> str:
     """Changes whenever anything a page shows changes (the pages reload when it does)."""
     parts = [view.state, view.updated_at] + [
-        (s.state, s.stage, sorted(s.stage_states.items()), s.failure_reason, sorted(s.thumbnails), len(s.metrics))
-        for s in view.sequences]
+        (s.state, s.stage, sorted(s.stage_states.items()), s.failure_reason, sorted(s.thumbnails), len(s.metrics),
+         s.progress.step if s.progress else None) for s in view.sequences]
     return hashlib.blake2b(json.dumps(parts, default=str).encode(), digest_size=8).hexdigest()
 
 
