@@ -25,6 +25,15 @@ def _settings():
     return settings
 
 
+def _job_bars():
+    """Progress bars of the HOPG jobs a flow waits on, on a terminal (flows.job_progress)."""
+    from contextlib import nullcontext
+
+    from flows.job_progress import JobBars
+
+    return JobBars() if sys.stderr.isatty() else nullcontext()
+
+
 def _fail(message: str, code: int = 1) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code)
@@ -276,8 +285,9 @@ def run(
 
     try:
         pipeline_config(profile, predictions, seed, hopg_steps)  # refuse bad options before starting Prefect
-        result = process_capture(capture_id, model=model, profile=profile, predictions=predictions, seed=seed,
-                                 hopg_steps=hopg_steps)
+        with _job_bars():
+            result = process_capture(capture_id, model=model, profile=profile, predictions=predictions, seed=seed,
+                                     hopg_steps=hopg_steps)
     except ValueError as exc:
         _fail(str(exc))
     _print_capture_result(result)
@@ -301,8 +311,9 @@ def batch(
     ids: list[str] | str = "pending" if capture_ids == ["pending"] else capture_ids
     try:
         pipeline_config(profile, predictions, 0, hopg_steps)  # refuse bad options before starting Prefect
-        summary = process_batch(ids, model=model, profile=profile, predictions=predictions, hopg_steps=hopg_steps,
-                                batch_name=name)
+        with _job_bars():
+            summary = process_batch(ids, model=model, profile=profile, predictions=predictions, hopg_steps=hopg_steps,
+                                    batch_name=name)
     except ValueError as exc:
         _fail(str(exc))
     from rich.console import Console
@@ -383,6 +394,56 @@ def dashboard(
     from flows.dashboard import serve
 
     serve(_settings(), host, port)
+
+
+@app.command()
+def view(
+    capture_id: Annotated[str, typer.Argument(help="Capture id (see `hostpg ls`).")],
+    run_id: Annotated[Optional[str], typer.Option("--run", help="Run id (default: the newest run with hopg/, else the newest).")] = None,
+    out: Annotated[Optional[Path], typer.Option("-o", "--out", help="Recording to write (default: the run's files folder, which the dashboard links).")] = None,
+    open_viewer: Annotated[bool, typer.Option("--open/--no-open", help="Open Rerun's viewer on it where a display exists.")] = True,
+    max_image_side: Annotated[int, typer.Option(help="Longest image side in the recording, pixels (intrinsics follow).")] = 640,
+) -> None:
+    """Write one run as a Rerun recording (.rrd) to scrub in 4D: cameras, images, HOST's masks and depth,
+    the object's trajectory, mesh and Gaussians, both hands, the quality checks."""
+    import os
+    import subprocess
+
+    from flows.dashboard.data import VIEWER_KEY
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureError, CaptureStore
+    from tasks.quality import HOPG_STAGE
+    from tasks.viewer import VIEW_FILE, write_recording
+
+    settings = _settings()
+    try:
+        capture = CaptureStore(settings.captures_dir).open(capture_id)
+    except CaptureError as exc:
+        _fail(str(exc))
+    assets = AssetStore(settings.assets_dir)
+    runs = [r for _, r in assets.list_runs(capture_id)]
+    if run_id is not None and run_id not in runs:
+        _fail(f"no run {run_id!r} of capture {capture_id!r} (runs: {', '.join(runs) or 'none'})")
+    if not runs:
+        _fail(f"capture {capture_id!r} has no processing run yet: `hostpg run {capture_id}` makes one")
+    if run_id is None:
+        finished = [r for r in runs if assets.open_run(capture_id, r, mode="r").has_stage(HOPG_STAGE)]
+        run_id = (finished or runs)[-1]
+    run = assets.open_run(capture_id, run_id)
+    path = out or run.path.with_suffix(".files") / VIEW_FILE
+    summary = write_recording(capture, run, path, max_image_side=max_image_side)
+    if out is None:  # where the dashboard's detail view finds it
+        run.merge_attr("exports", {VIEWER_KEY: str(path.relative_to(run.path.parent))})
+    typer.echo(f"recording of {capture_id} run {run_id}: {path} ({summary.frames} frames, "
+               f"{len(summary.cameras)} cameras, {path.stat().st_size / 1e6:.1f} MB)")
+    if summary.missing:
+        typer.echo(f"left out (the run has none yet): {', '.join(summary.missing)}")
+    if open_viewer and (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        subprocess.Popen([sys.executable, "-m", "rerun", str(path)], start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        typer.echo("opened in Rerun's viewer")
+    else:
+        typer.echo(f"no display here: open it where there is one with `rerun {path}` (rerun-sdk 0.41)")
 
 
 @app.command()
@@ -637,7 +698,8 @@ def demo(
     source = "HOST (the champion, else the shipped tiny model)" if predictions == "host" else "GT + noise stand-in"
     typer.echo(f"3/4 process_capture {target}: {source} -> PGO -> ICP -> HOPG ({hopg_steps} steps, a Ray job) "
                "-> export -> quality" + (" (the capture has no gt/: GT-free checks only)" if target == "demo" else ""))
-    result = process_capture(target, model="champion", predictions=predictions, hopg_steps=hopg_steps)
+    with _job_bars():
+        result = process_capture(target, model="champion", predictions=predictions, hopg_steps=hopg_steps)
     _print_capture_result(result)
     for key, value in sorted(result.get("metrics", {}).items()):
         if key.startswith("quality."):

@@ -16,7 +16,10 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from flows.job_progress import job_ended, job_started
+from storage.asset_store import AssetStore
 from storage.settings import Settings
+from tasks.hopg_progress import progress_file_of
 
 log = logging.getLogger(__name__)
 PID_FILE = "hopg-worker.pid"  # in the run's files dir: which process runs the job (ops, fault tests)
@@ -87,6 +90,8 @@ class HopgPool:
         settings_state["device"] = self.device
         ref = self._remote.remote(job.to_dict(), config, settings_state, self.threads)
         self._pending[ref] = (job.capture_id, time.perf_counter())
+        run_path = AssetStore(self.settings.assets_dir).path(job.capture_id, job.run_id)
+        job_started(job.capture_id, progress_file_of(run_path))  # the bars of `hostpg run` read it
 
     def __len__(self) -> int:
         return len(self._pending)
@@ -108,6 +113,7 @@ class HopgPool:
             if ready:
                 ref = ready[0]
                 cid, started = self._pending.pop(ref)
+                job_ended(cid)
                 try:
                     return JobOutcome(cid, self.ray.get(ref), None, now - started)
                 except RayTaskError as exc:
@@ -121,6 +127,7 @@ class HopgPool:
                 if now - started > limit:
                     self.ray.cancel(ref, force=True)
                     del self._pending[ref]
+                    job_ended(cid)
                     return JobOutcome(cid, None, f"hopg: over the time limit of {limit:g} s (job cancelled)",
                                       now - started)
 

@@ -42,6 +42,7 @@ from storage.asset_store import AssetRun, AssetStore
 from storage.capture_store import Capture, CaptureError, CaptureStore
 from tasks.gt_predictions import surface_accuracy_m
 from tasks.hopg_inputs import GtNoise, HopgInputError, HopgInputs, inputs_from_gt_noise, inputs_from_run
+from tasks.hopg_progress import ProgressWriter, progress_file_of
 from tasks.track import files_dir
 from tasks.tracking_types import (EXPORT_STAGE, HOST_STAGE, TRACK_STAGE, ArrayObservations, DepthCameras,
                                   ObjectMesh)
@@ -303,10 +304,12 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
         resumed_from = fit.step_index
         log.info("hopg %s: resumed at step %d from %s", capture.capture_id, resumed_from, ckpt)
     end = prof.steps if stop_after is None else min(prof.steps, stop_after)
+    live = ProgressWriter(progress_file_of(run.path), prof.steps, fit.step_index)  # the CLI and dashboard read it
 
     def on_step(f: SceneFit) -> None:
         if f.step_index % prof.checkpoint_every == 0 or f.step_index == end:
             f.save(ckpt)
+        live.update(f.step_index, f.losses[-1])
 
     if progress and fit.step_index < end:
         from rich.progress import Progress

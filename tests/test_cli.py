@@ -15,7 +15,7 @@ from conftest import make_landing
 
 runner = CliRunner()
 COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval", "hopg",
-            "run", "batch", "watch", "dashboard", "report"]
+            "run", "batch", "watch", "dashboard", "report", "view"]
 
 
 def test_console_script_help_lists_every_command() -> None:

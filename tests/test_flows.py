@@ -8,6 +8,7 @@ share the Ray instance and the Prefect server.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -84,8 +85,15 @@ def test_process_capture_end_to_end(factory) -> None:
     from storage.asset_store import AssetStore
     from storage.manifest import Manifest
 
-    result = process_capture("cap-a", predictions="gt-noise", hopg_steps=HOPG_STEPS)
+    from rich.console import Console
+
+    from flows.job_progress import JobBars
+
+    shown = io.StringIO()
+    with JobBars(console=Console(file=shown, force_terminal=True, width=140)):  # as `hostpg run` on a terminal
+        result = process_capture("cap-a", predictions="gt-noise", hopg_steps=HOPG_STEPS)
     assert result["success"], result["failure_reason"]
+    assert "HOPG cap-a" in shown.getvalue() and f"{HOPG_STEPS}/{HOPG_STEPS}" in shown.getvalue()
     assert result["stage_states"] == {s: "succeeded" for s in
                                       ("host_inference", "pose_graph", "icp", "hopg", "export", "quality")}
     run = AssetStore(factory.assets_dir).open_run("cap-a", result["run_id"], mode="r")

@@ -21,6 +21,7 @@ from storage.asset_store import AssetStore
 from storage.capture_store import CaptureStore
 from tasks.hopg import HOPG_STAGE, HopgProfile, run_hopg
 from tasks.hopg_inputs import GtNoise, HopgInputError
+from tasks.hopg_progress import progress_file_of, read_progress
 from tasks.synth.capture import SynthConfig, write_synthetic_capture
 from tasks.tracking_types import EXPORT_STAGE
 
@@ -67,6 +68,8 @@ def test_job_commits_hopg_and_export_layouts(stores, job) -> None:
     assert hopg["heldout_renders"].shape == (6, 4, 40, 40, 3) and hopg["heldout_renders"].attrs["views"] == [0, 2, 4, 6]
     assert "means" in hopg["fields/object"] and "colour_logit" in hopg["fields/background"]
     assert np.all(np.diff(hopg["losses"][:]) < 1.0)  # finite history
+    live = read_progress(progress_file_of(run.path))  # the live record the CLI's bars and the dashboard read
+    assert live is not None and live.step == live.total == 6 and live.loss == pytest.approx(hopg["losses"][-1])
     export = run.read_stage(EXPORT_STAGE)
     assert export["hand_meshes/right/vertices"].shape == right["vertices"].shape
     assert export["object_mesh/vertices"].shape[0] > 0

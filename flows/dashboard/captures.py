@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any
 
-from flows.dashboard.data import BatchView, DashboardData, NotFound, Sequence
+from flows.dashboard.data import BatchView, DashboardData, NotFound, Sequence, group_attrs
+from storage.asset_store import AssetStore
 from storage.batches import list_batches
 
 # "pending": ingested, never processed; "refused": ingest said no; else the newest run's state
@@ -54,6 +55,23 @@ def _stored_at(data: DashboardData, capture_id: str) -> str | None:
     return datetime.fromtimestamp(stamp, timezone.utc).isoformat()
 
 
+def _stored_run(data: DashboardData, capture_id: str) -> dict[str, Any] | None:
+    """The newest asset run of a capture the manifest has no run of (stages run by hand: ``hostpg
+    track``, ``hostpg hopg``), as a manifest row would give it."""
+    store = AssetStore(data.settings.assets_dir)
+    runs = store.list_runs(capture_id)
+    if not runs:
+        return None
+    run_id = runs[-1][1]
+    try:
+        path = store.path(capture_id, run_id)
+        attrs, stamp = group_attrs(path), os.stat(path / "zarr.json").st_mtime
+    except (OSError, ValueError):
+        return None
+    return {"run_id": run_id, "success": attrs.get("success"),
+            "failure_reason": attrs.get("failure_reason"), "updated_at": datetime.fromtimestamp(stamp, timezone.utc)}
+
+
 def _in_batches(data: DashboardData) -> set[str]:
     return {cid for record in list_batches(data.settings.batches_dir) for cid in record.get("captures") or []}
 
@@ -81,8 +99,8 @@ def loose_captures(data: DashboardData, detail_of: str | None = None) -> list[Ca
             newest_run[cid] = row
     entries = []
     for cid in sorted((stored | set(capture_rows)) - _in_batches(data)):
-        entry = _entry(data, cid, capture_rows.get(cid), newest_run.get(cid) if cid in stored else None,
-                       cid in stored, rows, cid == detail_of)
+        run_row = (newest_run.get(cid) or _stored_run(data, cid)) if cid in stored else None
+        entry = _entry(data, cid, capture_rows.get(cid), run_row, cid in stored, rows, cid == detail_of)
         if entry is not None:
             entries.append(entry)
     return sorted(entries, key=lambda e: e.at or "", reverse=True)

@@ -37,6 +37,7 @@ STAGES = ("host_inference", "pose_graph", "icp", "hopg", "export", "quality")
 SEQUENCE_STATES = ("queued", "running", "succeeded", "failed")
 THUMBNAILS = {"thumb_input": "input view", "thumb_render": "HOPG render", "thumb_mesh": "mesh preview"}
 VIDEO_KEY = "preview_mp4"
+VIEWER_KEY = "viewer_rrd"  # the run's Rerun recording, once `hostpg view` wrote it
 # shown on tiles, first found first; the detail view shows every metric
 KEY_METRICS = (
     ("quality.heldout_psnr_db", "held-out PSNR", " dB"),

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from flows.dashboard.data import SEQUENCE_STATES, STAGES, THUMBNAILS, BatchView, Sequence, parse_time
+from flows.dashboard.data import SEQUENCE_STATES, STAGES, THUMBNAILS, VIEWER_KEY, BatchView, Sequence, parse_time
 from tasks.hopg_progress import describe
 
 REFRESH_S = 5
@@ -450,6 +450,20 @@ def media_section(seq: Sequence, links: Links) -> str:
     return out
 
 
+def viewer_section(seq: Sequence, links: Links) -> str:
+    """The run's Rerun recording (``hostpg view``) for download, or the command that writes it."""
+    path = seq.exports.get(VIEWER_KEY)
+    url = links.file(path) if path is not None and path.is_file() and not links.static else None
+    if url:
+        return (f'<p id="viewer"><a href="{esc(url)}" download>download {esc(path.name)}</a> '
+                '<span class="muted">(a Rerun recording: cameras, images, HOST masks and depth, object and '
+                f"hands per frame; open it with <code>rerun {esc(path.name)}</code>, rerun-sdk 0.41)</span></p>")
+    if not seq.run_id:
+        return '<p class="muted" id="viewer">No run yet.</p>'
+    return (f'<p class="muted" id="viewer">No recording yet: <code>hostpg view {esc(seq.capture_id)} --run '
+            f"{esc(seq.run_id)}</code> writes one here.</p>")
+
+
 def exports_list(seq: Sequence, links: Links) -> str:
     if not seq.exports:
         return '<p class="muted">No exported files yet.</p>'
@@ -468,7 +482,8 @@ def sequence_body(view: BatchView, seq: Sequence, links: Links, media: bool = Tr
             f"<div><h2>Stages</h2>{stage_table(seq)}</div></div>"
             + (f"<h2>Thumbnails</h2>{media_section(seq, links)}" if media else "")
             + f"<h2>Quality checks</h2>{checks_table(seq)}<h2>Metrics</h2>{metrics_table(seq)}"
-            + (f"<h2>Exported files</h2>{exports_list(seq, links)}" if media else ""))
+            + (f"<h2>4D viewer</h2>{viewer_section(seq, links)}<h2>Exported files</h2>{exports_list(seq, links)}"
+               if media else ""))
 
 
 def render_capture(view: BatchView, seq: Sequence, links: Links) -> str:

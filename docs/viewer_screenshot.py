@@ -1,0 +1,78 @@
+"""A screenshot of Rerun's viewer on a recording from ``hostpg view`` (docs/viewer.png), headless.
+
+Rerun's own CLI (from rerun-sdk) serves its web viewer and the recording on two free loopback
+ports. Headless Debian chromium opens the viewer with WebGL on its software rasteriser
+(SwiftShader: no GPU needed), moves the frame timeline to ``--frame``, and saves a PNG.
+
+    python docs/viewer_screenshot.py RECORDING.rrd --out docs/viewer.png --frame 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from urllib.parse import quote
+
+CHROMIUM = Path("/usr/bin/chromium")
+GL_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(port: int, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.2)
+    raise TimeoutError(f"nothing listens on port {port} after {seconds:g} s")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("recording", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--frame", type=int, default=0, help="frame the timeline shows")
+    parser.add_argument("--settle", type=float, default=60.0, help="seconds to let the software renderer load and draw")
+    parser.add_argument("--size", default="1600x1000")
+    args = parser.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    web, grpc = free_port(), free_port()
+    server = subprocess.Popen([sys.executable, "-m", "rerun", "--web-viewer", "--bind", "127.0.0.1",
+                               "--web-viewer-port", str(web), "--port", str(grpc), str(args.recording.resolve())],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(web, 60)
+        wait_for(grpc, 60)
+        source = quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+        width, height = (int(v) for v in args.size.split("x"))
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=GL_ARGS)
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(f"http://127.0.0.1:{web}/?url={source}&renderer=webgl")
+            time.sleep(args.settle / 2)
+            page.keyboard.press("Home")  # the timeline's first frame, then step to the wanted one
+            for _ in range(args.frame):
+                page.keyboard.press("ArrowRight")
+            time.sleep(args.settle / 2)
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(args.out))
+            browser.close()
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+    print(args.out)
+
+
+if __name__ == "__main__":
+    main()
