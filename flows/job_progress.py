@@ -30,7 +30,8 @@ class JobBars:
     def __init__(self, console: Console | None = None, poll_s: float = POLL_S) -> None:
         self.progress = Progress(TextColumn("HOPG {task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TextColumn("steps"), TextColumn("{task.fields[status]}"),
-                                 console=console or Console(stderr=True), transient=False)
+                                 console=console or Console(stderr=True), transient=False,
+                                 redirect_stdout=False, redirect_stderr=False)  # other threads' streams stay theirs
         self.poll_s = poll_s
         self._jobs: dict[str, tuple[TaskID, Path, float]] = {}
         self._lock = threading.Lock()

@@ -91,7 +91,8 @@ class ProgressWriter:
         return True
 
     def write(self, progress: HopgProgress) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.writes:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(asdict(progress)))
         os.replace(tmp, self.path)

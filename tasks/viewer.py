@@ -163,9 +163,40 @@ def write_recording(capture: Capture, run: AssetRun, out: Path, *, max_image_sid
         if path not in summary.entities:
             summary.entities.append(path)
 
-    rig = capture.cameras
     scale = image_scale(capture.width, capture.height, max_image_side)
     size = (max(1, round(capture.width * scale)), max(1, round(capture.height * scale)))
+    _log_rig(log, rr, capture, size)
+    _log_object_assets(log, rr, run, hopg, track, export)
+    poses = object_poses(hopg, track)
+    if poses is None:
+        summary.missing.append("object poses")
+    host_views = [int(v) for v in host.attrs.get("view_ids", range(host["depth"].shape[1]))] if host is not None else []
+    if any(v >= capture.n_views for v in host_views):  # not this capture's views: leave HOST's maps out
+        summary.missing.append("host/ maps (their views are not the capture's)")
+        host, host_views = None, []
+    hands = {side: hopg[f"hands/{side}"] for side in hopg["hands"].group_keys()} if hopg is not None and "hands" in hopg else {}
+    for f in range(capture.n_frames):
+        rec.set_time("frame", sequence=f)
+        rec.set_time("time", duration=f / capture.fps)
+        _log_images(log, rr, capture, f, size, jpeg_quality)
+        _log_host(log, rr, capture.cameras.names, host, host_views, f, size)
+        if poses is not None:
+            log("world/object", rr.Transform3D(translation=poses[f, :3, 3], mat3x3=poses[f, :3, :3]))
+        for side, group in hands.items():
+            if "present" in group and not bool(group["present"][f]):
+                log(f"world/hands/{side}", rr.Clear(recursive=False))
+                continue
+            log(f"world/hands/{side}", rr.Mesh3D(vertex_positions=group["vertices"][f], triangle_indices=group["faces"][:],
+                                                 albedo_factor=CLASSES[1 if side == "left" else 2][2]))
+    log("quality", rr.TextDocument(quality_text(run, quality), media_type=rr.MediaType.MARKDOWN), static=True)
+    rec.flush()
+    rec.disconnect()
+    return summary
+
+
+def _log_rig(log, rr, capture: Capture, size: tuple[int, int]) -> None:
+    """The world's up axis and class colours, and every camera: pose and pinhole at the logged image size."""
+    rig = capture.cameras
     log("world", getattr(rr.ViewCoordinates, view_coordinates(rig.world_to_cam)),
         rr.AnnotationContext([rr.AnnotationInfo(id=i, label=n, color=c) for i, n, c in CLASSES]), static=True)
     radius = float(np.linalg.norm(rig.centers - rig.centers.mean(axis=0), axis=1).mean()) or 1.0
@@ -177,38 +208,23 @@ def write_recording(capture: Capture, run: AssetRun, out: Path, *, max_image_sid
             rr.Pinhole(image_from_camera=K, width=size[0], height=size[1], camera_xyz=rr.ViewCoordinates.RDF,
                        image_plane_distance=0.15 * radius), static=True)
 
-    poses = object_poses(hopg, track)
-    if poses is None:
-        summary.missing.append("object poses")
-    _log_object_assets(log, rr, run, hopg, track, export)
-    host_views = list(host.attrs.get("view_ids", range(host["depth"].shape[1]))) if host is not None else []
-    hands = {side: hopg[f"hands/{side}"] for side in hopg["hands"].group_keys()} if hopg is not None and "hands" in hopg else {}
-    for f in range(capture.n_frames):
-        rec.set_time("frame", sequence=f)
-        rec.set_time("time", duration=f / capture.fps)
-        images = capture.chunk(f, 1)[0]
-        for v, name in enumerate(rig.names):
-            log(f"world/cameras/{name}/image", rr.EncodedImage(contents=_jpeg(_resize(images[v], size), jpeg_quality),
-                                                               media_type="image/jpeg"))
-        maps = _host_maps(host, f)
-        for i, v in enumerate(host_views if maps is not None else []):
-            name = rig.names[v]
-            log(f"world/cameras/{name}/host/classes", rr.SegmentationImage(_resize(maps[0][i], size, nearest=True)))
-            depth_mm = np.clip(np.round(_resize(maps[1][i], size, nearest=True) * 1000.0), 0, 65535)
-            log(f"world/cameras/{name}/host/depth", rr.DepthImage(depth_mm.astype(np.uint16), meter=1000.0))
-        if poses is not None:
-            log("world/object", rr.Transform3D(translation=poses[f, :3, 3], mat3x3=poses[f, :3, :3]))
-        for side, group in hands.items():
-            if "present" in group and not bool(group["present"][f]):
-                log(f"world/hands/{side}", rr.Clear(recursive=False))
-                continue
-            log(f"world/hands/{side}", rr.Mesh3D(vertex_positions=group["vertices"][f],
-                                                 triangle_indices=group["faces"][:],
-                                                 albedo_factor=CLASSES[1 if side == "left" else 2][2]))
-    log("quality", rr.TextDocument(quality_text(run, quality), media_type=rr.MediaType.MARKDOWN), static=True)
-    rec.flush()
-    rec.disconnect()
-    return summary
+
+def _log_images(log, rr, capture: Capture, frame: int, size: tuple[int, int], quality: int) -> None:
+    images = capture.chunk(frame, 1)[0]
+    for v, name in enumerate(capture.cameras.names):
+        log(f"world/cameras/{name}/image",
+            rr.EncodedImage(contents=_jpeg(_resize(images[v], size), quality), media_type="image/jpeg"))
+
+
+def _log_host(log, rr, names: list[str], host: Any, views: list[int], frame: int, size: tuple[int, int]) -> None:
+    """HOST's classes and depth of one frame under each camera it saw, at the logged image size."""
+    maps = _host_maps(host, frame)
+    if maps is None:
+        return
+    for i, v in enumerate(views):
+        log(f"world/cameras/{names[v]}/host/classes", rr.SegmentationImage(_resize(maps[0][i], size, nearest=True)))
+        depth_mm = np.clip(np.round(_resize(maps[1][i], size, nearest=True) * 1000.0), 0, 65535)
+        log(f"world/cameras/{names[v]}/host/depth", rr.DepthImage(depth_mm.astype(np.uint16), meter=1000.0))
 
 
 def default_blueprint(names: list[str]) -> Any:
