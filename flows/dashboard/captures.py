@@ -16,6 +16,7 @@ from typing import Any
 from flows.dashboard.data import BatchView, DashboardData, NotFound, Sequence, group_attrs
 from storage.asset_store import AssetStore
 from storage.batches import list_batches
+from storage.capture_store import CAPTURE_ID_PATTERN, CAPTURE_SCHEMA
 
 # "pending": ingested, never processed; "refused": ingest said no; else the newest run's state
 CAPTURE_STATES = ("pending", "refused", "running", "succeeded", "failed")
@@ -55,6 +56,22 @@ def _stored_at(data: DashboardData, capture_id: str) -> str | None:
     return datetime.fromtimestamp(stamp, timezone.utc).isoformat()
 
 
+def _stored_ids(data: DashboardData) -> set[str]:
+    """Ids of the complete captures in the store, from their cached attributes (``CaptureStore.list``
+    opens every group through zarr: most of a front page's time with many captures)."""
+    root = data.settings.captures_dir
+    if not root.is_dir():
+        return set()
+    stored = set()
+    for path in root.glob("*.zarr"):
+        cid = path.name[: -len(".zarr")]
+        if path.is_dir() and CAPTURE_ID_PATTERN.match(cid):
+            attrs = data.capture_attrs(cid, [])
+            if attrs.get("complete") and attrs.get("schema") == CAPTURE_SCHEMA:
+                stored.add(cid)
+    return stored
+
+
 def _stored_run(data: DashboardData, capture_id: str) -> dict[str, Any] | None:
     """The newest asset run of a capture the manifest has no run of (stages run by hand: ``hostpg
     track``, ``hostpg hopg``), as a manifest row would give it."""
@@ -91,7 +108,7 @@ def _run_record(capture_id: str, row: dict[str, Any]) -> dict[str, Any]:
 def loose_captures(data: DashboardData, detail_of: str | None = None) -> list[CaptureEntry]:
     """Every capture in no batch, newest first; ``detail_of`` also gets its run's quality checks."""
     rows = data.rows()
-    stored = set(data.captures.list())
+    stored = _stored_ids(data)
     capture_rows = {cid: row for (cid, run_id), row in rows.items() if not run_id}
     newest_run: dict[str, dict[str, Any]] = {}
     for (cid, run_id), row in sorted(rows.items(), key=lambda item: _when(item[1])):
