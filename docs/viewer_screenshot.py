@@ -1,7 +1,7 @@
 """A screenshot of Rerun's viewer on a recording from ``hostpg view`` (docs/viewer.png), headless.
 
-Rerun's own CLI (from rerun-sdk) serves its web viewer and the recording on two free loopback
-ports. Headless Debian chromium opens the viewer with WebGL on its software rasteriser
+Rerun's own CLI (from rerun-sdk) serves its web viewer on a free loopback port, and a small HTTP
+server the recording (with CORS, so the viewer may fetch it). Headless Debian chromium opens the viewer with WebGL on its software rasteriser
 (SwiftShader: no GPU needed), moves the frame timeline to ``--frame``, and saves a PNG.
 
     python docs/viewer_screenshot.py RECORDING.rrd --out docs/viewer.png --frame 6
@@ -10,10 +10,14 @@ ports. Headless Debian chromium opens the viewer with WebGL on its software rast
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from urllib.parse import quote
 
@@ -37,6 +41,25 @@ def wait_for(port: int, seconds: float) -> None:
     raise TimeoutError(f"nothing listens on port {port} after {seconds:g} s")
 
 
+def serve_file(path: Path) -> ThreadingHTTPServer:
+    """Serve ``path``'s folder on a free loopback port, readable from the viewer's origin (CORS)."""
+
+    class Handler(SimpleHTTPRequestHandler):
+        def __init__(self, *a, **kw) -> None:
+            super().__init__(*a, directory=str(path.parent), **kw)
+
+        def end_headers(self) -> None:
+            self.send_header("Access-Control-Allow-Origin", "*")
+            super().end_headers()
+
+        def log_message(self, *a) -> None:
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("recording", type=Path)
@@ -48,13 +71,14 @@ def main() -> None:
     from playwright.sync_api import sync_playwright
 
     web, grpc = free_port(), free_port()
+    # its own session: `python -m rerun` runs the viewer binary as a child, which must end with it
     server = subprocess.Popen([sys.executable, "-m", "rerun", "--web-viewer", "--bind", "127.0.0.1",
-                               "--web-viewer-port", str(web), "--port", str(grpc), str(args.recording.resolve())],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               "--web-viewer-port", str(web), "--port", str(grpc)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    files = serve_file(args.recording.resolve())  # fetched whole over HTTP: much faster than the gRPC stream
     try:
         wait_for(web, 60)
-        wait_for(grpc, 60)
-        source = quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+        source = quote(f"http://127.0.0.1:{files.server_address[1]}/{args.recording.name}", safe="")
         width, height = (int(v) for v in args.size.split("x"))
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=GL_ARGS)
@@ -69,7 +93,8 @@ def main() -> None:
             page.screenshot(path=str(args.out))
             browser.close()
     finally:
-        server.terminate()
+        files.shutdown()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
     print(args.out)
 

@@ -54,8 +54,8 @@ class RecordingSummary:
 
 
 def view_coordinates(world_to_cam: np.ndarray) -> str:
-    """The Rerun ``ViewCoordinates`` name whose up axis is nearest the rig's up (the cameras' mean -y)."""
-    up = -world_to_cam[:, 1, :3].mean(axis=0)
+    """The Rerun ``ViewCoordinates`` name whose up axis is nearest the rig's up (``rig_up``)."""
+    up = rig_up(world_to_cam)
     axis = int(np.argmax(np.abs(up)))
     return f"RIGHT_HAND_{'XYZ'[axis]}_{'UP' if up[axis] > 0 else 'DOWN'}"
 
@@ -110,7 +110,26 @@ def gaussian_points(run: AssetRun, export: Any) -> tuple[np.ndarray, np.ndarray,
         linear = cols["albedo"]
     else:
         linear = cols["sh"][:, :3] * sh_basis(torch.tensor([0.0, 0.0, 1.0]), 0)[0].item()
-    return means, np.clip(linear, 0.0, 1.0) ** (1 / 2.2), cols["scale"].mean(axis=1)  # gamma: for the eye
+    # gamma: for the eye; radius one sigma, half the splat's visible extent, so the mesh shows between them
+    return means, np.clip(linear, 0.0, 1.0) ** (1 / 2.2), 0.5 * cols["scale"].mean(axis=1)
+
+
+def hand_meshes(hopg: Any) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per side: vertices [F, Nv, 3] (world), their normals, faces [Nf, 3], present [F] (hopg/)."""
+    import torch
+
+    from models.hand.volumetric import vertex_normals
+
+    if hopg is None or "hands" not in hopg:
+        return {}
+    out = {}
+    for side in hopg["hands"].group_keys():
+        group = hopg[f"hands/{side}"]
+        vertices, faces = group["vertices"][:], group["faces"][:]
+        normals = vertex_normals(torch.from_numpy(vertices), torch.from_numpy(faces).long()).numpy()
+        present = group["present"][:] if "present" in group else np.ones(len(vertices), bool)
+        out[side] = (vertices, normals, faces, present)
+    return out
 
 
 def quality_text(run: AssetRun, quality: Any) -> str:
@@ -154,8 +173,12 @@ def write_recording(capture: Capture, run: AssetRun, out: Path, *, max_image_sid
     host, track = _stage(run, HOST_STAGE, summary.missing), _stage(run, TRACK_STAGE, summary.missing)
     hopg, export = _stage(run, HOPG_STAGE, summary.missing), _stage(run, EXPORT_STAGE, summary.missing)
     quality = _stage(run, QUALITY_STAGE, summary.missing)
+    poses = object_poses(hopg, track)
+    if poses is None:
+        summary.missing.append("object poses")
+    rig = capture.cameras
     rec = rr.RecordingStream("hostpg", recording_id=f"{capture.capture_id}/{run.run_id}")
-    rec.save(out, default_blueprint=default_blueprint(capture.cameras.names))
+    rec.save(out, default_blueprint=default_blueprint(rig.names, eye_for(rig.world_to_cam, rig.centers, poses)))
     rec.set_log_time_enabled(False)  # the frame and time timelines only: the same run, the same recording
 
     def log(path: str, *values: Any, static: bool = False) -> None:
@@ -167,14 +190,11 @@ def write_recording(capture: Capture, run: AssetRun, out: Path, *, max_image_sid
     size = (max(1, round(capture.width * scale)), max(1, round(capture.height * scale)))
     _log_rig(log, rr, capture, size)
     _log_object_assets(log, rr, run, hopg, track, export)
-    poses = object_poses(hopg, track)
-    if poses is None:
-        summary.missing.append("object poses")
     host_views = [int(v) for v in host.attrs.get("view_ids", range(host["depth"].shape[1]))] if host is not None else []
     if any(v >= capture.n_views for v in host_views):  # not this capture's views: leave HOST's maps out
         summary.missing.append("host/ maps (their views are not the capture's)")
         host, host_views = None, []
-    hands = {side: hopg[f"hands/{side}"] for side in hopg["hands"].group_keys()} if hopg is not None and "hands" in hopg else {}
+    hands = hand_meshes(hopg)
     for f in range(capture.n_frames):
         rec.set_time("frame", sequence=f)
         rec.set_time("time", duration=f / capture.fps)
@@ -182,12 +202,12 @@ def write_recording(capture: Capture, run: AssetRun, out: Path, *, max_image_sid
         _log_host(log, rr, capture.cameras.names, host, host_views, f, size)
         if poses is not None:
             log("world/object", rr.Transform3D(translation=poses[f, :3, 3], mat3x3=poses[f, :3, :3]))
-        for side, group in hands.items():
-            if "present" in group and not bool(group["present"][f]):
+        for side, (vertices, normals, faces, present) in hands.items():
+            if not present[f]:
                 log(f"world/hands/{side}", rr.Clear(recursive=False))
                 continue
-            log(f"world/hands/{side}", rr.Mesh3D(vertex_positions=group["vertices"][f], triangle_indices=group["faces"][:],
-                                                 albedo_factor=CLASSES[1 if side == "left" else 2][2]))
+            log(f"world/hands/{side}", rr.Mesh3D(vertex_positions=vertices[f], vertex_normals=normals[f],
+                                                 triangle_indices=faces, albedo_factor=CLASSES[1 if side == "left" else 2][2]))
     log("quality", rr.TextDocument(quality_text(run, quality), media_type=rr.MediaType.MARKDOWN), static=True)
     rec.flush()
     rec.disconnect()
@@ -222,24 +242,43 @@ def _log_host(log, rr, names: list[str], host: Any, views: list[int], frame: int
     if maps is None:
         return
     for i, v in enumerate(views):
-        log(f"world/cameras/{names[v]}/host/classes", rr.SegmentationImage(_resize(maps[0][i], size, nearest=True)))
+        log(f"world/cameras/{names[v]}/host/classes",
+            rr.SegmentationImage(_resize(maps[0][i], size, nearest=True), opacity=0.5))
         depth_mm = np.clip(np.round(_resize(maps[1][i], size, nearest=True) * 1000.0), 0, 65535)
         log(f"world/cameras/{names[v]}/host/depth", rr.DepthImage(depth_mm.astype(np.uint16), meter=1000.0))
 
 
-def default_blueprint(names: list[str]) -> Any:
-    """The layout the viewer opens with: the 4D scene (camera frusta, HOST's depth as points, the
-    object and hands) beside two cameras' images under HOST's classes, and the quality checks;
-    the frame timeline below."""
+def rig_up(world_to_cam: np.ndarray) -> np.ndarray:
+    """The rig's up direction in world: the cameras' mean -y, unit length."""
+    up = -world_to_cam[:, 1, :3].mean(axis=0)
+    return up / (np.linalg.norm(up) or 1.0)
+
+
+def eye_for(world_to_cam: np.ndarray, centres: np.ndarray, poses: np.ndarray | None) -> tuple[list, list, list]:
+    """A 3D view's eye (position, look target, up): towards the first camera, at 45 % of its
+    distance to the object's mean position and a little above, so object and hands fill the view."""
+    up = rig_up(world_to_cam)
+    target = poses[:, :3, 3].mean(axis=0) if poses is not None else centres.mean(axis=0)
+    away = centres[0] - target
+    position = target + 0.45 * away + 0.2 * np.linalg.norm(away) * up
+    return position.tolist(), target.tolist(), up.tolist()
+
+
+def default_blueprint(names: list[str], eye: tuple[list, list, list] | None = None) -> Any:
+    """The layout the viewer opens with: the 4D scene (camera frusta, the object's mesh, Gaussians and
+    trajectories, the hands) beside two cameras' images under HOST's classes, and the quality checks;
+    the frame timeline below. HOST's depth is in the recording but not in this scene (every view's
+    pixels as points would hide the object): add ``world/cameras/**`` to the view to see it."""
     import rerun.blueprint as rrb
 
     shown = list(dict.fromkeys([names[0], names[len(names) // 2]]))
-    scene = ["+ world/**", "- world/cameras/**"] + [f"+ world/cameras/{n}" for n in names] + \
-            [f"+ world/cameras/{n}/host/depth" for n in names]
+    scene = ["+ world/**", "- world/cameras/**"] + [f"+ world/cameras/{n}" for n in names]
     cameras = [rrb.Spatial2DView(origin=f"world/cameras/{n}", name=f"{n}: image, HOST classes",
                                  contents=["$origin/image", "$origin/host/classes"]) for n in shown]
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Spatial3DView(origin="world", name="4D scene", contents=scene),
+        rrb.Horizontal(rrb.Spatial3DView(origin="world", name="4D scene", contents=scene, eye_controls=None if eye is None
+                                         else rrb.archetypes.EyeControls3D(position=eye[0], look_target=eye[1],
+                                                                           eye_up=eye[2])),
                        rrb.Vertical(*cameras, rrb.TextDocumentView(origin="quality", name="quality checks")),
                        column_shares=[3, 2]),
         rrb.TimePanel(state="expanded", timeline="frame"), collapse_panels=True)
