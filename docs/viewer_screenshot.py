@@ -2,9 +2,10 @@
 
 Rerun's own CLI (from rerun-sdk) serves its web viewer on a free loopback port, and a small HTTP
 server the recording (with CORS, so the viewer may fetch it). Headless Debian chromium opens the viewer with WebGL on its software rasteriser
-(SwiftShader: no GPU needed), moves the frame timeline to ``--frame``, and saves a PNG.
+(SwiftShader: no GPU needed), waits while it loads the whole recording (the timeline then rests on
+the last frame), and saves a PNG.
 
-    python docs/viewer_screenshot.py RECORDING.rrd --out docs/viewer.png --frame 6
+    python docs/viewer_screenshot.py RECORDING.rrd --out docs/viewer.png --settle 240
 """
 
 from __future__ import annotations
@@ -64,7 +65,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("recording", type=Path)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--frame", type=int, default=0, help="frame the timeline shows")
     parser.add_argument("--settle", type=float, default=60.0, help="seconds to let the software renderer load and draw")
     parser.add_argument("--size", default="1600x1000")
     args = parser.parse_args()
@@ -84,11 +84,7 @@ def main() -> None:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=GL_ARGS)
             page = browser.new_page(viewport={"width": width, "height": height})
             page.goto(f"http://127.0.0.1:{web}/?url={source}&renderer=webgl")
-            time.sleep(args.settle / 2)
-            page.keyboard.press("Home")  # the timeline's first frame, then step to the wanted one
-            for _ in range(args.frame):
-                page.keyboard.press("ArrowRight")
-            time.sleep(args.settle / 2)
+            time.sleep(args.settle)
             args.out.parent.mkdir(parents=True, exist_ok=True)
             page.screenshot(path=str(args.out))
             browser.close()
