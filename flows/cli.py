@@ -624,7 +624,7 @@ def synth(
         typer.echo(f"contact sheet: {write_contact_sheet(capture, preview)}")
 
 
-def _print_journey_scores(settings, capture_id: str, run_id: str, truth) -> None:
+def _print_journey_scores(settings, capture_id: str, run_id: str, truth, step: str = "") -> None:
     """HOST's figures and the assets' accuracy of a run on a truth-less capture, against ``truth``'s gt/."""
     from storage.asset_store import AssetStore
     from storage.capture_store import CaptureStore
@@ -634,12 +634,36 @@ def _print_journey_scores(settings, capture_id: str, run_id: str, truth) -> None
 
     run = AssetStore(settings.assets_dir).open_run(capture_id, run_id, mode="r")
     capture = CaptureStore(settings.captures_dir).open(capture_id)
-    typer.echo(f"4/4 scores of run {run_id} against the ground truth of {truth.capture_id} (kept aside)")
+    typer.echo(f"{step}scores of run {run_id} against the ground truth of {truth.capture_id} (kept aside)")
     if run.has_stage(HOST_STAGE):
         for key, value in score_host_outputs(run.read_stage(HOST_STAGE), truth).values.items():
             typer.echo(f"    HOST {LABELS[key]:<40} {value:8.3f}")
     for key, value in score_run(run, capture, truth).items():
         typer.echo(f"    {key:<45} {value:8.3f}")
+
+
+@app.command()
+def score(
+    capture_id: Annotated[str, typer.Argument(help="The ingested (truth-less) capture that was processed.")],
+    truth: Annotated[str, typer.Option("--truth", help="The synthetic capture it was made from (`hostpg synth --landing`).")],
+    run_id: Annotated[Optional[str], typer.Option("--run", help="Asset run (default: the capture's latest).")] = None,
+) -> None:
+    """Score a processed capture's assets against a synthetic copy's ground truth, kept aside (the journey)."""
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureError, CaptureStore
+    from tasks.journey import JourneyScoreError
+
+    settings = _settings()
+    store = CaptureStore(settings.captures_dir)
+    runs = [r for _, r in AssetStore(settings.assets_dir).list_runs(capture_id)]
+    if not runs:
+        _fail(f"capture {capture_id!r} has no asset runs (process it with `hostpg run {capture_id}`)")
+    if run_id is not None and run_id not in runs:
+        _fail(f"capture {capture_id!r} has no run {run_id!r}; runs: {', '.join(sorted(runs))}")
+    try:
+        _print_journey_scores(settings, capture_id, run_id or sorted(runs)[-1], store.open(truth))
+    except (CaptureError, JourneyScoreError) as exc:
+        _fail(str(exc))
 
 
 @app.command()
@@ -705,7 +729,7 @@ def demo(
         if key.startswith("quality."):
             typer.echo(f"    {key:<48} {value:10.3f}")
     if predictions == "host":
-        _print_journey_scores(settings, "demo", result["run_id"], truth)
+        _print_journey_scores(settings, "demo", result["run_id"], truth, step="4/4 ")
     typer.echo(f"done in {time.perf_counter() - started:.1f} s: "
                + ("succeeded" if result["success"] else f"failed ({result['failure_reason']})"))
     typer.echo(f"next: `hostpg ls`; MLflow: `.venv/bin/mlflow ui --backend-store-uri {settings.effective_mlflow_uri}`; "

@@ -15,7 +15,7 @@ from conftest import make_landing
 
 runner = CliRunner()
 COMMANDS = ["config", "ingest", "info", "ls", "compact", "synth", "track", "demo", "train", "infer", "host-eval", "hopg",
-            "run", "batch", "watch", "dashboard", "report", "view"]
+            "run", "batch", "watch", "dashboard", "report", "view", "score"]
 
 
 def test_console_script_help_lists_every_command() -> None:
@@ -139,3 +139,32 @@ def test_run_batch_and_watch_refuse_bad_options(home: Path, tmp_path: Path) -> N
 def test_report_of_an_unknown_batch_names_it(home: Path) -> None:
     result = runner.invoke(app, ["report", "no-such-batch", "-o", str(home / "r.html")])
     assert result.exit_code == 1 and "no-such-batch" in result.output
+
+
+def test_score_prints_a_runs_errors_against_the_truth_and_names_what_is_missing(settings) -> None:
+    """The journey's last step: a run's track scored against the synthetic copy it came from."""
+    import numpy as np
+
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureStore
+    from tasks.gt_predictions import align_to_first_frame
+    from tasks.synth.capture import SynthConfig, write_synthetic_capture
+
+    truth = write_synthetic_capture(CaptureStore(settings.captures_dir),
+                                    SynthConfig(views=3, frames=4, size=32, seed=2, supersample=1), "copy")
+    poses = align_to_first_frame(np.asarray(truth.group["gt"]["object_to_world"][:], np.float64))
+    run = AssetStore(settings.assets_dir).create_run("copy")
+    with run.write_stage("track") as group:
+        group.create_array("object_to_world_pgo", data=poses)
+        shifted = poses.copy()
+        shifted[:, :3, 3] += [0.0, 0.0, 0.01]
+        group.create_array("object_to_world", data=shifted)
+    result = runner.invoke(app, ["score", "copy", "--truth", "copy"])
+    assert result.exit_code == 0, result.output
+    lines = dict(line.split()[-2:] for line in result.output.splitlines() if line.startswith("    object_"))
+    assert float(lines["object_rotation_err_deg_pgo"]) == 0.0
+    assert 0.0 < float(lines["object_translation_err_mm_icp"]) <= 10.0
+    missing = runner.invoke(app, ["score", "copy", "--truth", "nope"])
+    assert missing.exit_code == 1 and "no such capture" in missing.output
+    none = runner.invoke(app, ["score", "other", "--truth", "copy"])
+    assert none.exit_code == 1 and "has no asset runs" in none.output
