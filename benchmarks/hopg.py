@@ -23,10 +23,15 @@
    cpu profile's iterations before (60) and now (200), with and without the pull-back, and the
    paper's 1000.
 
+5. ``--parts profile``: one ``cpu``-profile job step (5 frames x 3 views, two hands, key light;
+   ``hopg_step_profile.py``) broken down by part, forward and backward apart, in ms. With
+   ``--baseline REV`` the same measurement of the code at git revision REV runs beside it (a
+   temporary worktree, this harness) and the table shows both and their ratio.
+
 ``--from-gt`` starts the fit at the GT poses (how far the model's own optimum lies from them) and
 ``--set KEY=VALUE`` overrides a FitConfig setting of the fit (a schedule variant, one command).
 
-Usage: python benchmarks/hopg.py [--parts step,fit,job,collision] [--ablations] [--quick] [--steps 300] [--size 128]
+Usage: python benchmarks/hopg.py [--parts step,fit,job,collision,profile] [--baseline REV] [--ablations] [--quick] [--steps 300] [--size 128]
        [--views-per-frame 4] [--points 3000] [--seed 17] [--from-gt] [--set KEY=VALUE ...] [--threads 1]
        [--job-seed 5] [--job-object random|box|mug|blob|tool|torus|...]
 Without ``--quick`` the tables are appended to benchmarks/RESULTS.md.
@@ -257,6 +262,31 @@ def collision_rows(root: Path, quick: bool) -> tuple[list[list[str]], str]:
     return rows, note
 
 
+def profile_section(baseline: str | None, reps: int) -> tuple[str, str]:
+    """The step profile of this tree (and of ``baseline`` beside it): (table, note)."""
+    import hopg_step_profile as hsp
+
+    runs = {}
+    order = ([("baseline", baseline)] if baseline else []) + [("this tree", None)]
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, rev in order:
+            runs[label] = hsp.measure_revision(rev, Path(tmp), reps)
+    now = runs["this tree"]
+    base = runs.get("baseline")
+    rows = hsp.comparison_rows(now, base)
+    header = ["part", "fwd ms", "bwd ms", "total ms", "share", "top-level ops"]
+    if base:
+        header = ["part", "baseline ms (fwd / bwd)", "now ms (fwd / bwd)", "now / baseline", "share now", "ops baseline -> now"]
+    steps = now["profile"]["steps"]
+    note = (f"One cpu-profile step = 5 frames x 3 views at 128 px, two hands, key light, backdrop, normal-depth term on "
+            f"one of the {steps} profiled steps (the profile's every second step); capture 21 views x 10 frames, seed 5; "
+            f"step counter at 100 (poses move). 1 torch thread. Times are each op's own CPU time in a profiled run "
+            f"(means over {steps} steps); backward ops are counted to the part whose forward op made them. "
+            f"Unprofiled step wall times (ms): this tree {[round(w) for w in now['walls_ms']]}"
+            + (f", baseline {[round(w) for w in base['walls_ms']]} ({baseline})" if base else "") + ".")
+    return markdown_table(header, rows), note
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
@@ -279,6 +309,8 @@ def main() -> None:
     ap.add_argument("--appearances", default=DEFAULT_APPEARANCES, help="appearance models of the fit part")
     ap.add_argument("--step-reps", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
+    ap.add_argument("--baseline", help="with --parts profile: a git revision profiled beside this tree")
+    ap.add_argument("--profile-reps", type=int, default=4, help="unprofiled steps timed per tree (--parts profile)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.quick:
@@ -345,6 +377,13 @@ def main() -> None:
             print(note)
             if not args.quick:
                 append_results("HOPG offline collision phase (benchmarks/hopg.py --parts collision)", table + "\n\n" + note)
+        if "profile" in parts:
+            table, note = profile_section(args.baseline, 2 if args.quick else args.profile_reps)
+            print(table)
+            print(note)
+            if not args.quick:
+                append_results("HOPG step profile by part, cpu profile (benchmarks/hopg.py --parts profile)",
+                               table + "\n\n" + note)
         if "job" in parts:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only,
                                  args.job_seed, args.job_object)
