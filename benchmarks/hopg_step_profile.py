@@ -216,7 +216,7 @@ def measure_revision(rev: str | None, tmp: Path, reps: int) -> dict:
             tree = tmp / f"tree-{rev}"
             subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", str(tree), rev], check=True,
                            capture_output=True)
-        env["PYTHONPATH"] = os.pathsep.join([str(tree), str(here)])
+        env["PYTHONPATH"] = os.pathsep.join([str(tree), str(here)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
         subprocess.run([sys.executable, str(here / "hopg_step_profile.py"), "--json", str(out), "--reps", str(reps)],
                        check=True, env=env, cwd=tree)
     finally:

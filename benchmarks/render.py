@@ -1,4 +1,4 @@
-"""Benchmark: HOPG surfel renderer, tile backend vs dense reference (CPU).
+"""Benchmark: HOPG surfel renderer, every CPU backend side by side: compiled, tile, dense reference.
 
 Forward and backward time per view at 128x128 and 256x256 for 10k and 50k
 splats tangent to a sphere (a stand-in for a converged hand/object model: a few
@@ -11,6 +11,10 @@ is timed on one view, on a band of rows through the image centre, and scaled by
 (pixels x visible splats), which is how its cost grows: every pixel evaluates
 every visible splat, in fixed-size checkpointed chunks. ``--full-dense`` times
 full images instead (slow: ~3 min for 128x128 / 10k alone on 2 cores).
+
+The compiled backend (numba loops) is timed after one untimed call (its kernels load from
+numba's on-disk cache, or compile once, ~20-40 s). All backends run in the same process, one
+after the other per configuration, so the ratios compare like with like on a loaded machine.
 
 Usage: python benchmarks/render.py [--reps 5] [--dense-reps 2] [--views 2] [--band 8] [--tile-size 4]
 Prints a table; figures vary a lot on shared machines, so each is the minimum
@@ -26,6 +30,7 @@ from dataclasses import replace
 import torch
 
 from models.hopg.render import render
+from models.hopg.render.compiled import numba_available
 from results import append_results, markdown_table
 from models.hopg.render.geometry import project_splats
 from models.hopg.render.scenes import SplatScene, sphere_scene
@@ -87,42 +92,40 @@ def main() -> None:
           f"{args.views} views per call, min of {args.reps}")
     warm = sphere_scene(2000, 1, 64, 64)
     time_render(warm, "tile", 1, args.tile_size)
+    compiled = numba_available()
+    if compiled:
+        time_render(warm, "compiled", 1, args.tile_size)
     time_render(band_scene(warm, 4), "dense", 1, args.tile_size)
     rows = []
     for res, n in CONFIGS:
         scene = sphere_scene(n, args.views, res, res)
         tf, tb = time_render(scene, "tile", args.reps, args.tile_size)
+        cf, cb = time_render(scene, "compiled", args.reps, args.tile_size) if compiled else (float("nan"),) * 2
         one = replace(scene, world_to_cam=scene.world_to_cam[:1], K=scene.K[:1])
         full = args.full_dense
         dense_scene = one if full else band_scene(one, args.band)
         scale = visible_pairs(one) / visible_pairs(dense_scene)
         df, db = (t * scale for t in time_render(dense_scene, "dense", args.dense_reps, args.tile_size))
         note = "full image" if full else f"{args.band}-row band, scaled x{scale:.0f}"
-        rows.append((res, n, tf, tb, df, db, note))
+        rows.append((res, n, cf, cb, tf, tb, df, db, note))
         print(f"  done {res}x{res} {n} splats", flush=True)
-    hdr = f"{'image':>9} {'splats':>7} | {'tile fwd':>9} {'tile bwd':>9} {'tile tot':>9} | {'dense fwd':>9} {'dense bwd':>9} {'dense tot':>9} | {'ratio':>6} | dense timing"
+    table = markdown_table(
+        ["image", "splats", "compiled fwd / bwd s", "tile fwd / bwd s", "tile / compiled (total)", "dense total s",
+         "dense / tile", "dense timing"],
+        [[f"{res}x{res}", n, f"{cf:.3f} / {cb:.3f}", f"{tf:.3f} / {tb:.3f}", f"{(tf + tb) / (cf + cb):.1f}x",
+          f"{df + db:.1f}", f"{(df + db) / (tf + tb):.0f}x", note] for res, n, cf, cb, tf, tb, df, db, note in rows])
     print()
-    print(hdr)
-    print("-" * len(hdr))
-    for res, n, tf, tb, df, db, note in rows:
-        print(
-            f"{res:>4}x{res:<4} {n:>7} | {tf:>8.3f}s {tb:>8.3f}s {tf + tb:>8.3f}s | "
-            f"{df:>8.2f}s {db:>8.2f}s {df + db:>8.2f}s | {(df + db) / (tf + tb):>5.0f}x | {note}"
-        )
-    t128 = [r for r in rows if r[0] == 128]
+    print(table)
     steps = []
-    for res, n, tf, tb, *_ in t128:
-        print(f"HOPG step estimate (5 frames x 17 views, {res}x{res}, {n} splats, tile): {85 * (tf + tb):.0f}s")
-        steps.append(f"{n} splats: {85 * (tf + tb):.0f} s (paper: ~0.6 s per step on an A100)")
+    for res, n, cf, cb, tf, tb, *_ in (r for r in rows if r[0] == 128):
+        steps.append(f"{n} splats: tile {85 * (tf + tb):.0f} s, compiled {85 * (cf + cb):.0f} s")
+    print("HOPG step estimate (5 frames x 17 views at 128x128): " + "; ".join(steps))
     if not args.no_record:
-        table = markdown_table(
-            ["image", "splats", "tile fwd s", "tile bwd s", "tile total s", "dense total s", "dense / tile", "dense timing"],
-            [[f"{res}x{res}", n, f"{tf:.3f}", f"{tb:.3f}", f"{tf + tb:.3f}", f"{df + db:.1f}",
-              f"{(df + db) / (tf + tb):.0f}x", note] for res, n, tf, tb, df, db, note in rows])
-        append_results("2DGS renderer, forward + backward per view (benchmarks/render.py)",
-                       f"Per view, min of {args.reps} runs, {args.views} views per call, CPU.\n\n{table}\n\n"
-                       "Estimated full HOPG step (5 frames x 17 views at 128x128, tile backend): "
-                       + "; ".join(steps) + ".")
+        append_results("2DGS renderer, forward + backward per view, every CPU backend (benchmarks/render.py)",
+                       f"Per view, min of {args.reps} runs, {args.views} views per call, CPU, "
+                       f"{torch.get_num_threads()} torch (and numba) threads.\n\n{table}\n\n"
+                       "Estimated renderer share of a full HOPG step (5 frames x 17 views at 128x128; paper: ~0.6 s "
+                       "per step on an A100): " + "; ".join(steps) + ".")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from models.hopg.render import GsplatUnavailableError, gsplat_available, normals_to_world, render
+from models.hopg.render import GsplatUnavailableError, gsplat_available, normals_to_world, render, resolve_backend
 from models.hopg.render.scenes import look_at, random_scene
 from models.hopg.render.types import ALPHA_MAX
 
@@ -159,9 +159,9 @@ def test_normals_to_world_inverts_camera_rotation() -> None:
 def test_backend_selection() -> None:
     scene = random_scene(20, num_views=1, width=16, height=12, seed=1)
     auto = render(*scene.args(), backend="auto")
-    tile = render(*scene.args(), backend="tile")
+    picked = render(*scene.args(), backend=resolve_backend("auto", scene.means.device))
+    assert torch.equal(auto.color, picked.color)
     if not gsplat_available(scene.means.device):
-        assert torch.equal(auto.color, tile.color)
         with pytest.raises(GsplatUnavailableError, match="gsplat"):
             render(*scene.args(), backend="gsplat")
     with pytest.raises(ValueError, match="unknown backend"):

@@ -3,9 +3,11 @@
 One entry point, :func:`render`, with interchangeable backends:
 
 * ``"tile"``  — pure PyTorch, CPU friendly, tile-binned (the default off-GPU);
+* ``"compiled"`` — the tile backend's rasteriser as numba loops (``compiled.py``), forward and
+  backward; same outputs, several times faster on CPU (the default off-GPU where numba imports);
 * ``"dense"`` — every splat at every pixel; reference for tests/benchmarks only;
 * ``"gsplat"`` — gsplat's CUDA ``rasterization_2dgs`` (needs CUDA + gsplat);
-* ``"auto"``  — gsplat when usable for the inputs' device, else tile.
+* ``"auto"``  — gsplat when usable for the inputs' device, else compiled on CPU (tile without numba).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from .compiled import numba_available, render_compiled
 from .dense import render_dense
 from .geometry import lowpass_compensation
 from .gsplat_backend import GsplatUnavailableError, gsplat_available, render_gsplat
@@ -32,7 +35,7 @@ def _log_once(message: str) -> None:
     _LOG.warning(message)
 
 
-Backend = Literal["auto", "tile", "dense", "gsplat"]
+Backend = Literal["auto", "tile", "compiled", "dense", "gsplat"]
 
 __all__ = [
     "Backend",
@@ -87,15 +90,15 @@ def render(
         background: Background feature, scalar, [C] or [V, C]; default 0.
         near, far: Splats whose centre depth is outside (near, far) are culled and
             pixels whose hit depth is <= near skipped; also the 2DGS distortion range.
-        backend: "tile", "dense", "gsplat" or "auto" (see module docstring).
+        backend: "tile", "compiled", "dense", "gsplat" or "auto" (see module docstring).
         num_labels: Channels of ``label_alpha``.
-        tile_size: Tile edge for the tile (default 4) / gsplat (default 16) backends.
+        tile_size: Tile edge for the tile and compiled (default 4) / gsplat (default 16) backends.
         max_pairs: Pixel x splat pairs per vectorised batch (tile/dense memory knob).
         checkpoint_batches: Tile backend only: recompute batches in backward to
             save memory; None decides from the call's size (see ``render_tile``).
         backdrop: Raw sums of splats behind all of these (e.g. a static background from
             ``tile.static_backdrop``), composited under them: [V, H, W, C + 3 + L + 6].
-            Tile and dense backends only.
+            Tile, compiled and dense backends only.
         antialias: Scale each splat's opacity per view by ``geometry.lowpass_compensation``,
             so sub-pixel and edge-on surfels do not dilate silhouettes (after Mip-Splatting's
             compensation of the 2DGS low-pass), on the narrower disk ``ANTIALIAS_LOWPASS_VAR``.
@@ -130,6 +133,8 @@ def render(
         raise ValueError("the gsplat backend takes no backdrop: render the background splats with the others")
     if chosen == "gsplat":
         return render_gsplat(inp, tile_size=tile_size or 16)
+    if chosen == "compiled":
+        return render_compiled(inp, tile_size=tile_size or 4)
     if chosen == "dense":
         return render_dense(inp, **({"max_pairs": max_pairs} if max_pairs else {}))
     return render_tile(
@@ -143,14 +148,18 @@ def render(
 def resolve_backend(backend: Backend, device: torch.device) -> str:
     """Map "auto" to a concrete backend; fail loudly if gsplat is asked for but unusable."""
     if backend == "auto":
-        return "gsplat" if gsplat_available(device) else "tile"
+        if gsplat_available(device):
+            return "gsplat"
+        return "compiled" if device.type == "cpu" and numba_available() else "tile"
     if backend == "gsplat" and not gsplat_available(device):
         raise GsplatUnavailableError(
             "backend='gsplat' requested but gsplat/CUDA is not usable for tensors on "
             f"{device} (cuda_available={torch.cuda.is_available()}); use backend='tile'"
         )
-    if backend not in ("tile", "dense", "gsplat"):
-        raise ValueError(f"unknown backend {backend!r}; expected auto, tile, dense or gsplat")
+    if backend == "compiled" and not numba_available():
+        raise ValueError("backend='compiled' needs numba (pip install numba); use backend='tile'")
+    if backend not in ("tile", "compiled", "dense", "gsplat"):
+        raise ValueError(f"unknown backend {backend!r}; expected auto, tile, compiled, dense or gsplat")
     return backend
 
 

@@ -1,0 +1,314 @@
+"""Compiled CPU backend: the tile backend's rasteriser as numba loops, forward and backward.
+
+Why: the tile backend evaluates every pixel of a tile against its whole padded splat list as
+dense tensors, and autograd keeps every intermediate; on 2 cores that is about half of a HOPG
+step (RESULTS.md, HOPG step profile). Here projection, features and binning are the tile
+backend's own torch code (``tile.project_splats``, ``tile._pack_params``, ``tile.bin_splats``),
+so their gradients stay autograd's, and only the per-pixel loop is compiled:
+
+* forward: per (view, tile), in parallel, per pixel front to back over the tile's depth-sorted
+  list: the ray-splat alpha and depth (``geometry.surfel_alpha``'s rule) and the raw sums of
+  ``composite.composite`` (features, opacity, depth, |n.r|, median depth, distortion);
+* backward: the same walk again per pixel, then back to front with the closed form of
+  ``composite._FusedComposite.backward`` and the chain rule through ``surfel_alpha``, into one
+  gradient row per (tile, splat) entry (no two tiles write the same row), summed per splat in
+  torch.
+
+The tile backend stays the readable reference; ``tests/test_render_compiled.py`` checks this one
+against it and the dense reference in every map and gradient.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .composite import RAW_EXTRA, finalize, splat_features
+from .geometry import project_splats
+from .tile import TileBins, _pack_params, bin_splats
+from .types import ALPHA_MAX, ALPHA_MIN, GRAZING_COS, RenderInputs, RenderOutput
+
+try:  # optional at import time: the backend is only chosen where numba imports
+    import numba
+    from numba import njit, prange
+except ImportError:  # pragma: no cover - numba is a declared dependency
+    numba = None
+
+
+def numba_available() -> bool:
+    """Whether the compiled backend can run here."""
+    return numba is not None
+
+
+if numba is not None:
+
+    @njit(inline="always", fastmath=False)
+    def _pair(lin, prm, r, x, y, steep_min, near):
+        """Alpha, depth, |n.r| of pixel (x, y) and splat row r, and what the backward needs:
+        (alpha, z, ndotr, use3d, gauss, u, v, ph_z, s, dx, dy, clamped), alpha before the clamp
+        being opacity * gauss; ``clamped``: no gradient reaches the pair's alpha."""
+        ph_x = x * lin[r, 0, 0] + y * lin[r, 1, 0] + lin[r, 2, 0]
+        ph_y = x * lin[r, 0, 1] + y * lin[r, 1, 1] + lin[r, 2, 1]
+        ph_z = x * lin[r, 0, 2] + y * lin[r, 1, 2] + lin[r, 2, 2]
+        s = x * lin[r, 0, 3] + y * lin[r, 1, 3] + lin[r, 2, 3]
+        dx = x * lin[r, 0, 4] + y * lin[r, 1, 4] + lin[r, 2, 4]
+        dy = x * lin[r, 0, 5] + y * lin[r, 1, 5] + lin[r, 2, 5]
+        ndotr = abs(s)
+        rho2d = dx * dx + dy * dy
+        use3d = (ph_x * ph_x + ph_y * ph_y <= rho2d * ph_z * ph_z) and ph_z != 0.0 and ndotr >= steep_min
+        u = 0.0
+        v = 0.0
+        if use3d:
+            u = ph_x / ph_z
+            v = ph_y / ph_z
+            rho = u * u + v * v
+            z = prm[r, 0] * u + prm[r, 1] * v + prm[r, 2]
+        else:
+            rho = rho2d
+            z = prm[r, 2]
+        gauss = math.exp(-0.5 * rho)
+        alpha_raw = prm[r, 3] * gauss
+        if alpha_raw >= ALPHA_MIN and z > near:
+            clamped = alpha_raw > ALPHA_MAX
+            alpha = ALPHA_MAX if clamped else alpha_raw
+        else:
+            alpha, z, clamped = 0.0, 1.0, True  # no gradient reaches a dropped pair
+        return alpha, z, ndotr, use3d, gauss, u, v, ph_z, s, dx, dy, clamped
+
+    @njit(inline="always")
+    def _pixel_xy(t, p, n_tiles, tiles_x, ts):
+        lt = t % n_tiles
+        return (lt % tiles_x) * ts + p % ts, (lt // tiles_x) * ts + p // ts
+
+    @njit(inline="always")
+    def _steep_min(kinv, view, x, y):
+        a = kinv[view, 0, 0] * x + kinv[view, 0, 1] * y + kinv[view, 0, 2]
+        b = kinv[view, 1, 0] * x + kinv[view, 1, 1] * y + kinv[view, 1, 2]
+        c = kinv[view, 2, 0] * x + kinv[view, 2, 1] * y + kinv[view, 2, 2]
+        return GRAZING_COS * math.sqrt(a * a + b * b + c * c)
+
+    @njit(parallel=True, cache=True)
+    def _forward(lin, prm, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
+                 out):
+        nf = feats.shape[1]
+        n_tiles = tiles_x * tiles_y
+        a_m, b_m = far / (far - near), far * near / (far - near)
+        for t in prange(out.shape[0]):
+            k_n = counts[t]
+            if k_n == 0:
+                continue
+            o = offsets[t]
+            view = t // n_tiles
+            w_buf = np.empty(k_n)
+            z_buf = np.empty(k_n)
+            for p in range(ts * ts):
+                x, y = _pixel_xy(t, p, n_tiles, tiles_x, ts)
+                if x >= width or y >= height:
+                    continue  # tiles overhang the image; those pixels are cropped
+                sm = _steep_min(kinv, view, x, y)
+                trans = 1.0
+                last = 0
+                depth_sum = 0.0
+                ndotr_sum = 0.0
+                for k in range(k_n):
+                    r = splat_ids[o + k]
+                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, r, x, y, sm, near)
+                    w = alpha * trans
+                    w_buf[k] = w
+                    z_buf[k] = z
+                    if alpha > 0.0:
+                        if trans > 0.5:
+                            last = k + 1
+                        for c in range(nf):
+                            out[t, p, c] += w * feats[r, c]
+                        depth_sum += w * z
+                        ndotr_sum += w * ndotr
+                        trans *= 1.0 - alpha
+                median = z_buf[last - 1] if last > 0 else 0.0
+                centre = a_m - b_m / max(median, near)
+                wsum = 0.0
+                m1 = 0.0
+                m2 = 0.0
+                for k in range(k_n):
+                    m = (a_m - b_m / z_buf[k]) - centre
+                    wsum += w_buf[k]
+                    m1 += w_buf[k] * m
+                    m2 += w_buf[k] * m * m
+                out[t, p, nf] = 1.0 - trans
+                out[t, p, nf + 1] = depth_sum
+                out[t, p, nf + 2] = ndotr_sum
+                out[t, p, nf + 3] = median
+                out[t, p, nf + 4] = max(wsum * m2 - m1 * m1, 0.0)
+
+    @njit(parallel=True, cache=True)
+    def _backward(lin, prm, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
+                  grad, g_lin, g_prm, g_feats):
+        nf = feats.shape[1]
+        n_tiles = tiles_x * tiles_y
+        a_m, b_m = far / (far - near), far * near / (far - near)
+        for t in prange(grad.shape[0]):
+            k_n = counts[t]
+            if k_n == 0:
+                continue
+            o = offsets[t]
+            view = t // n_tiles
+            a_buf = np.empty(k_n)
+            t_buf = np.empty(k_n)
+            z_buf = np.empty(k_n)
+            n_buf = np.empty(k_n)
+            for p in range(ts * ts):
+                x, y = _pixel_xy(t, p, n_tiles, tiles_x, ts)
+                if x >= width or y >= height:
+                    continue
+                sm = _steep_min(kinv, view, x, y)
+                trans = 1.0
+                last = 0
+                for k in range(k_n):
+                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, splat_ids[o + k], x, y, sm, near)
+                    a_buf[k] = alpha
+                    t_buf[k] = trans
+                    z_buf[k] = z
+                    n_buf[k] = ndotr
+                    if alpha > 0.0:
+                        if trans > 0.5:
+                            last = k + 1
+                        trans *= 1.0 - alpha
+                t_final = trans
+                median = z_buf[last - 1] if last > 0 else 0.0
+                centre = a_m - b_m / max(median, near)
+                wsum = 0.0
+                m1 = 0.0
+                m2 = 0.0
+                for k in range(k_n):
+                    w = a_buf[k] * t_buf[k]
+                    m = (a_m - b_m / z_buf[k]) - centre
+                    wsum += w
+                    m1 += w * m
+                    m2 += w * m * m
+                g_op = grad[t, p, nf]
+                g_depth = grad[t, p, nf + 1]
+                g_nd = grad[t, p, nf + 2]
+                g_med = grad[t, p, nf + 3]
+                g_dist = grad[t, p, nf + 4]
+                behind = 0.0
+                for k in range(k_n - 1, -1, -1):
+                    alpha = a_buf[k]
+                    if alpha == 0.0:
+                        continue  # w = 0: no output depends on this pair
+                    r = splat_ids[o + k]
+                    e = o + k
+                    w = alpha * t_buf[k]
+                    z = z_buf[k]
+                    m = (a_m - b_m / z) - centre
+                    c_k = g_depth * z + g_nd * n_buf[k] + g_dist * (m * (m * wsum - 2.0 * m1) + m2)
+                    for c in range(nf):
+                        c_k += grad[t, p, c] * feats[r, c]
+                        g_feats[e, c] += w * grad[t, p, c]
+                    g_alpha = c_k * t_buf[k] - (behind - g_op * t_final) / (1.0 - alpha)
+                    behind += w * c_k
+                    g_z = w * (g_depth + 2.0 * b_m * g_dist * (wsum * m - m1) / (z * z))
+                    if k == last - 1:
+                        g_z += g_med
+                    g_s_abs = w * g_nd
+                    _, _, _, use3d, gauss, u, v, ph_z, s, dx, dy, clamped = _pair(lin, prm, r, x, y, sm, near)
+                    g_raw = 0.0 if clamped else g_alpha
+                    g_prm[e, 3] += g_raw * gauss
+                    g_rho = -0.5 * g_raw * prm[r, 3] * gauss
+                    g_out0 = 0.0
+                    g_out1 = 0.0
+                    g_out2 = 0.0
+                    g_out4 = 0.0
+                    g_out5 = 0.0
+                    if use3d:
+                        g_prm[e, 0] += g_z * u
+                        g_prm[e, 1] += g_z * v
+                        g_prm[e, 2] += g_z
+                        g_u = 2.0 * u * g_rho + prm[r, 0] * g_z
+                        g_v = 2.0 * v * g_rho + prm[r, 1] * g_z
+                        g_out0 = g_u / ph_z
+                        g_out1 = g_v / ph_z
+                        g_out2 = -(g_u * u + g_v * v) / ph_z
+                    else:
+                        g_prm[e, 2] += g_z
+                        g_out4 = 2.0 * dx * g_rho
+                        g_out5 = 2.0 * dy * g_rho
+                    g_out3 = g_s_abs if s > 0.0 else (-g_s_abs if s < 0.0 else 0.0)
+                    for i in range(3):
+                        q = x if i == 0 else (y if i == 1 else 1.0)
+                        g_lin[e, i, 0] += q * g_out0
+                        g_lin[e, i, 1] += q * g_out1
+                        g_lin[e, i, 2] += q * g_out2
+                        g_lin[e, i, 3] += q * g_out3
+                        g_lin[e, i, 4] += q * g_out4
+                        g_lin[e, i, 5] += q * g_out5
+
+
+def _np(t: Tensor) -> np.ndarray:
+    return t.detach().contiguous().cpu().numpy()
+
+
+class _CompiledRaster(torch.autograd.Function):
+    """Raw sums [V * n_tiles, P, F + RAW_EXTRA] of the binned lists; gradients to lin, prm, feats."""
+
+    @staticmethod
+    def forward(ctx, lin: Tensor, prm: Tensor, feats: Tensor, bins: TileBins, tile_size: int, width: int, height: int,
+                kinv: Tensor, near: float, far: float) -> Tensor:
+        n_rows = bins.counts.shape[0]
+        out = np.zeros((n_rows, tile_size * tile_size, feats.shape[1] + RAW_EXTRA), dtype=_np(lin).dtype)
+        args = (_np(lin), _np(prm), _np(feats), _np(bins.splat_ids), _np(bins.offsets), _np(bins.counts),
+                bins.tiles_x, bins.tiles_y, tile_size, width, height, _np(kinv).astype(np.float64), float(near), float(far))
+        _with_threads(_forward, *args, out)
+        ctx.args = args
+        ctx.splat_ids = bins.splat_ids
+        ctx.shapes = (lin.shape, prm.shape, feats.shape)
+        return torch.from_numpy(out).to(lin.device)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor):
+        lin_np = ctx.args[0]
+        m = ctx.splat_ids.shape[0]
+        dt = lin_np.dtype
+        g_lin = np.zeros((m, 3, 6), dt)
+        g_prm = np.zeros((m, 4), dt)
+        g_feats = np.zeros((m, ctx.args[2].shape[1]), dt)
+        _with_threads(_backward, *ctx.args, _np(grad).astype(dt, copy=False), g_lin, g_prm, g_feats)
+        ids = ctx.splat_ids
+        out = []
+        for g, shape in zip((g_lin, g_prm, g_feats), ctx.shapes):
+            out.append(torch.zeros(shape, dtype=grad.dtype, device=grad.device).index_add_(0, ids, torch.from_numpy(g)))
+        return (*out, None, None, None, None, None, None, None)
+
+
+def _with_threads(kernel, *args) -> None:
+    """Run a kernel with as many numba threads as torch uses (a shared machine sets 1)."""
+    threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    before = numba.get_num_threads()
+    numba.set_num_threads(threads)
+    try:
+        kernel(*args)
+    finally:
+        numba.set_num_threads(before)
+
+
+def render_compiled(inp: RenderInputs, tile_size: int = 4) -> RenderOutput:
+    """Render all views with the compiled rasteriser (same binning and outputs as ``render_tile``)."""
+    if numba is None:
+        raise RuntimeError("the compiled backend needs numba (pip install numba); use backend='tile'")
+    proj = project_splats(inp)
+    v, n = inp.num_views, inp.num_splats
+    feats = splat_features(inp, proj.normals, proj.plane_dist).reshape(v * n, -1)
+    lin, prm = _pack_params(proj, inp.opacities, inp.lowpass_var)
+    kinv = torch.linalg.inv(inp.K.detach())
+    bins = bin_splats(proj, tile_size, inp.width, inp.height)
+    grid = _CompiledRaster.apply(lin, prm, feats, bins, tile_size, inp.width, inp.height, kinv, inp.near, inp.far)
+    ts, depth_dim = tile_size, grid.shape[-1]
+    img = (grid.reshape(v, bins.tiles_y, bins.tiles_x, ts, ts, depth_dim).permute(0, 1, 3, 2, 4, 5)
+           .reshape(v, bins.tiles_y * ts, bins.tiles_x * ts, depth_dim)[:, : inp.height, : inp.width])
+    return finalize(img, inp, proj.valid)
+
+
+__all__ = ["numba_available", "render_compiled"]
