@@ -282,8 +282,10 @@ def profile_section(baseline: str | None, reps: int) -> tuple[str, str]:
             f"one of the {steps} profiled steps (the profile's every second step); capture 21 views x 10 frames, seed 5; "
             f"step counter at 100 (poses move). 1 torch thread. Times are each op's own CPU time in a profiled run "
             f"(means over {steps} steps); backward ops are counted to the part whose forward op made them. "
-            f"Unprofiled step wall times (ms): this tree {[round(w) for w in now['walls_ms']]}"
-            + (f", baseline {[round(w) for w in base['walls_ms']]} ({baseline})" if base else "") + ".")
+            f"Unprofiled steps, wall / process CPU ms: this tree {[round(w) for w in now['walls_ms']]} / "
+            f"{[round(w) for w in now.get('cpus_ms', [])]}"
+            + (f"; baseline ({baseline}) {[round(w) for w in base['walls_ms']]} / {[round(w) for w in base.get('cpus_ms', [])]}"
+               if base else "") + ". The two trees run one after the other in child processes of one run.")
     return markdown_table(header, rows), note
 
 

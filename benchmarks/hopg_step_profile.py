@@ -190,17 +190,20 @@ def job_step(root: Path, frames: int = 10, size: int = 128, seed: int = 5, start
 
 
 def measure(root: Path, reps: int = 4, profiled: int = 2, frames: int = 10) -> dict:
-    """Median unprofiled step wall time (ms) over ``reps`` steps and the profile of ``profiled``
+    """Median unprofiled step wall and process CPU time (ms; CPU time is the steadier figure on a
+    shared machine, the step using one thread) over ``reps`` steps and the profile of ``profiled``
     further steps (an even count: the cpu profile has the normal-depth term every second step)."""
     fit, build = job_step(root, frames)
     fit.step()  # warm-up (first-call allocations, the backdrop's cache)
-    walls = []
+    walls, cpus = [], []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fit.step()
         walls.append(1000 * (time.perf_counter() - t0))
+        cpus.append(1000 * (time.process_time() - c0))
     prof = profile_steps(fit.step, profiled)
-    return {"wall_ms": float(np.median(walls)), "walls_ms": walls, "build_s": build, "profile": asdict(prof)}
+    return {"wall_ms": float(np.median(walls)), "walls_ms": walls, "cpu_ms": float(np.median(cpus)), "cpus_ms": cpus,
+            "build_s": build, "profile": asdict(prof)}
 
 
 def measure_revision(rev: str | None, tmp: Path, reps: int) -> dict:
@@ -250,6 +253,9 @@ def comparison_rows(now: dict, base: dict | None) -> list[list[str]]:
                  f"{sum(p_base.ops.values())} -> {sum(p_now.ops.values())}"])
     rows.append(["step, not profiled (median wall)", f"{base['wall_ms']:.0f}", f"{now['wall_ms']:.0f}",
                  f"{now['wall_ms'] / base['wall_ms']:.2f}", "", ""])
+    if "cpu_ms" in base and "cpu_ms" in now:
+        rows.append(["**step, not profiled (median process CPU time)**", f"**{base['cpu_ms']:.0f}**",
+                     f"**{now['cpu_ms']:.0f}**", f"**{now['cpu_ms'] / base['cpu_ms']:.2f}**", "", ""])
     return rows
 
 

@@ -36,6 +36,7 @@ from models.hopg.fit import STATE_VERSION as FIT_STATE_VERSION, FitConfig, Scene
 from models.hopg.hands import ARAP_KINDS, ArapKind, HandField, shown_triples
 from models.hopg.losses import LossWeights, psnr, ssim
 from models.hopg.ply import save_object_field
+from models.hopg.pose_choice import keep_better_object_poses
 from models.hopg.scene import render_frame, render_reflectance
 from models.host.data import evenly_spaced_views
 from storage.asset_store import AssetRun, AssetStore
@@ -323,7 +324,13 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
     if fit.hands is not None and collisions and not (fit.collisions and fit.collisions[-1]["step"] == fit.step_index):
         fit.resolve_collisions()  # the last offline phase, after the last step
         fit.save(ckpt)
+    # Never worse than the input: per frame, the object pose with the lower held-out error stays.
+    choice = keep_better_object_poses(fit, held_out) if held_out else None
+    if choice is not None:
+        log.info("hopg %s: %s", capture.capture_id, choice.summary())
     metrics, renders = evaluate_fit(fit, inputs, capture, held_out, train)
+    if choice is not None:
+        metrics.update(choice.metrics())
     mesh = object_mesh_from_fit(fit, inputs, prof)
     if capture.has_ground_truth and len(mesh.vertices):
         metrics.update(surface_accuracy(fit, mesh, capture, prof.tsdf_frame_stride))
@@ -333,7 +340,8 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
         write_hopg_group(group, fit, inputs, renders, held_out, metrics)
         group.attrs.update({"profile": asdict(prof), "seed": seed, "appearance": appearance, "arap": arap,
                             "collisions_enabled": collisions, "source": inputs.source, "notes": inputs.notes,
-                            "lpips": fit.lpips_report, "resumed_from_step": resumed_from, "train_views": train})
+                            "lpips": fit.lpips_report, "resumed_from_step": resumed_from, "train_views": train,
+                            "object_pose_choice": choice.summary() if choice else "no held-out views: refined poses kept"})
     files = files_dir(run)
     with run.write_stage(EXPORT_STAGE, config_hash=config_hash) as group:
         exported = write_export_group(group, fit, mesh, files, run)

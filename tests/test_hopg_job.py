@@ -95,6 +95,16 @@ def test_job_metrics_against_ground_truth(job) -> None:
     assert job["surface_accuracy_mm_median"] < 10.0
 
 
+def test_job_ends_no_worse_on_held_out_views_than_its_input_object_poses(stores, job) -> None:
+    assert job["object_pose_heldout_mse_final"] <= job["object_pose_heldout_mse_input"]
+    assert job["object_pose_heldout_mse_final"] <= job["object_pose_heldout_mse_refined"]
+    kept = job["object_frames_kept_from_input"]
+    assert kept in range(7)
+    run = stores[1].open_run("cap", job["run_id"])
+    choice = run.read_stage(HOPG_STAGE).attrs["object_pose_choice"]
+    assert ("all 6 frames" in choice) if kept == 0 else (f"{int(kept)} of 6 frames" in choice)
+
+
 def test_job_resumes_exactly_from_its_checkpoint(stores, cache, job) -> None:
     first = _run(stores, cache, seed=7, stop_after=3, collisions=False)
     assert first["stopped_at_step"] == 3 and Path(first["checkpoint"]).is_file()

@@ -247,6 +247,7 @@ class BackgroundField(nn.Module):
         k = min(neighbours, count - 1)
         self.register_buffer("neighbours", (dirs @ dirs.T).topk(k + 1, dim=1).indices[:, 1:], persistent=False)
         self._backdrops: dict[tuple, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+        self._operators: dict[tuple, tuple] = {}
 
     @property
     def num_gaussians(self) -> int:
@@ -314,6 +315,20 @@ class BackgroundField(nn.Module):
             self._backdrops[key] = (*static_backdrop(inp, order_independent=self.blend == "normalised"), step)
         return self._backdrops[key]
 
+    def _view_operator(self, world_to_cam: Tensor, K: Tensor, width: int, height: int, num_labels: int):
+        """Cached per camera: the colour operator (grid pixels x splats weights, sparse) and the
+        colour-free raw sums already at image resolution, so a render costs one sparse product
+        and the upsampling of three channels (profile: the per-call scatter and the upsampling of
+        all channels were 7 % of a cpu-profile step)."""
+        key = (width, height, num_labels, tuple(world_to_cam.detach().cpu().double().flatten().tolist()),
+               tuple(K.detach().cpu().double().flatten().tolist()))
+        if key not in self._operators:
+            pixel, splat, weight, constant, step = self._view_backdrop(world_to_cam, K, width, height, num_labels)
+            h, w = constant.shape[1:3]
+            weights = _SparseRows(pixel, splat, weight, (h * w, self.num_gaussians))
+            self._operators[key] = (weights, _upsample(constant[0], step, width, height), (h, w, step))
+        return self._operators[key]
+
     def backdrop(self, world_to_cam: Tensor, K: Tensor, width: int, height: int, num_labels: int = 4) -> Tensor:
         """Raw sums of the background alone in V views, for ``render(..., backdrop=...)``:
         [V, H, W, 3 + 3 + L + 1 + 5], differentiable in the colours. Needs :attr:`static`."""
@@ -322,13 +337,45 @@ class BackgroundField(nn.Module):
         colours = self.colours()
         maps = []
         for v in range(len(world_to_cam)):
-            pixel, splat, weight, constant, step = self._view_backdrop(world_to_cam[v], K[v], width, height, num_labels)
-            h, w = constant.shape[1:3]
-            colour = colours.new_zeros(h * w, 3).index_add(0, pixel, weight[:, None] * colours[splat])
-            raw = torch.cat([colour.reshape(h, w, 3), constant[0]], dim=-1)
-            if step > 1:  # align_corners=False puts grid pixel X at the fine block centre step X + (step - 1) / 2
-                raw = torch.nn.functional.interpolate(raw.permute(2, 0, 1)[None], scale_factor=step, mode="bilinear",
-                                                      align_corners=False)[0].permute(1, 2, 0)
-                raw = raw[step:step + height, step:step + width]  # drop the margin
-            maps.append(raw)
+            weights, constant, (h, w, step) = self._view_operator(world_to_cam[v], K[v], width, height, num_labels)
+            colour = _upsample(weights.apply(colours).reshape(h, w, 3), step, width, height)
+            maps.append(torch.cat([colour, constant], dim=-1))
         return torch.stack(maps)
+
+
+def _upsample(grid: Tensor, step: int, width: int, height: int) -> Tensor:
+    """A backdrop grid [h, w, C] at image resolution [H, W, C] (bilinear; drops the one-pixel margin)."""
+    if step == 1:
+        return grid
+    # align_corners=False puts grid pixel X at the fine block centre step X + (step - 1) / 2
+    fine = torch.nn.functional.interpolate(grid.permute(2, 0, 1)[None], scale_factor=step, mode="bilinear",
+                                           align_corners=False)[0].permute(1, 2, 0)
+    return fine[step:step + height, step:step + width]
+
+
+class _SparseRows:
+    """A fixed sparse matrix W [R, N] (rows from (row, col, value) triples) applied to x [N, C] as
+    W @ x, differentiable in x; W and W^T kept in CSR so forward and backward are one product each."""
+
+    def __init__(self, rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> None:
+        import warnings
+
+        with warnings.catch_warnings():  # "sparse CSR support is in beta": matmul with a dense matrix is all we use
+            warnings.simplefilter("ignore", UserWarning)
+            coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape, check_invariants=False).coalesce()
+            self.forward_csr = coo.to_sparse_csr()
+            self.backward_csr = coo.t().coalesce().to_sparse_csr()
+
+    def apply(self, x: Tensor) -> Tensor:
+        return _SparseProduct.apply(x, self.forward_csr, self.backward_csr)
+
+
+class _SparseProduct(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, w: Tensor, w_t: Tensor) -> Tensor:
+        ctx.w_t = w_t
+        return w @ x
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return ctx.w_t @ grad.contiguous(), None, None

@@ -21,6 +21,7 @@ against it and the dense reference in every map and gradient.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import torch
@@ -31,11 +32,20 @@ from .geometry import project_splats
 from .tile import TileBins, _pack_params, bin_splats
 from .types import ALPHA_MAX, ALPHA_MIN, GRAZING_COS, RenderInputs, RenderOutput
 
+#: A pixel's walk stops once its transmittance falls below this (3DGS stops at 1e-4): what lies
+#: behind adds at most T_STOP times its value to any map, far below the 1e-5 the tests allow.
+T_STOP: float = 1e-7
+
 try:  # optional at import time: the backend is only chosen where numba imports
     import numba
     from numba import njit, prange
 except ImportError:  # pragma: no cover - numba is a declared dependency
     numba = None
+else:
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        # numba's own thread pool: the default probes TBB first and warns on every machine with an
+        # older TBB (one comes with other packages here); kernels are called from one thread only.
+        numba.config.THREADING_LAYER = "workqueue"
 
 
 def numba_available() -> bool:
@@ -46,7 +56,7 @@ def numba_available() -> bool:
 if numba is not None:
 
     @njit(inline="always", fastmath=False)
-    def _pair(lin, prm, r, x, y, steep_min, near):
+    def _pair(lin, prm, rho_cut, r, x, y, steep_min, near):
         """Alpha, depth, |n.r| of pixel (x, y) and splat row r, and what the backward needs:
         (alpha, z, ndotr, use3d, gauss, u, v, ph_z, s, dx, dy, clamped), alpha before the clamp
         being opacity * gauss; ``clamped``: no gradient reaches the pair's alpha."""
@@ -69,6 +79,8 @@ if numba is not None:
         else:
             rho = rho2d
             z = prm[r, 2]
+        if rho > rho_cut[r]:  # surely below ALPHA_MIN (rho_cut has a margin): no exp needed
+            return 0.0, 1.0, ndotr, use3d, 0.0, u, v, ph_z, s, dx, dy, True
         gauss = math.exp(-0.5 * rho)
         alpha_raw = prm[r, 3] * gauss
         if alpha_raw >= ALPHA_MIN and z > near:
@@ -91,7 +103,7 @@ if numba is not None:
         return GRAZING_COS * math.sqrt(a * a + b * b + c * c)
 
     @njit(parallel=True, cache=True)
-    def _forward(lin, prm, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
+    def _forward(lin, prm, rho_cut, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
                  out):
         nf = feats.shape[1]
         n_tiles = tiles_x * tiles_y
@@ -115,7 +127,7 @@ if numba is not None:
                 ndotr_sum = 0.0
                 for k in range(k_n):
                     r = splat_ids[o + k]
-                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, r, x, y, sm, near)
+                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, rho_cut, r, x, y, sm, near)
                     w = alpha * trans
                     w_buf[k] = w
                     z_buf[k] = z
@@ -127,6 +139,11 @@ if numba is not None:
                         depth_sum += w * z
                         ndotr_sum += w * ndotr
                         trans *= 1.0 - alpha
+                        if trans < T_STOP:
+                            for j in range(k + 1, k_n):
+                                w_buf[j] = 0.0
+                                z_buf[j] = 1.0
+                            break
                 median = z_buf[last - 1] if last > 0 else 0.0
                 centre = a_m - b_m / max(median, near)
                 wsum = 0.0
@@ -144,7 +161,7 @@ if numba is not None:
                 out[t, p, nf + 4] = max(wsum * m2 - m1 * m1, 0.0)
 
     @njit(parallel=True, cache=True)
-    def _backward(lin, prm, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
+    def _backward(lin, prm, rho_cut, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
                   grad, g_lin, g_prm, g_feats):
         nf = feats.shape[1]
         n_tiles = tiles_x * tiles_y
@@ -167,7 +184,7 @@ if numba is not None:
                 trans = 1.0
                 last = 0
                 for k in range(k_n):
-                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, splat_ids[o + k], x, y, sm, near)
+                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, rho_cut, splat_ids[o + k], x, y, sm, near)
                     a_buf[k] = alpha
                     t_buf[k] = trans
                     z_buf[k] = z
@@ -176,6 +193,12 @@ if numba is not None:
                         if trans > 0.5:
                             last = k + 1
                         trans *= 1.0 - alpha
+                        if trans < T_STOP:
+                            for j in range(k + 1, k_n):
+                                a_buf[j] = 0.0
+                                t_buf[j] = 0.0
+                                z_buf[j] = 1.0
+                            break
                 t_final = trans
                 median = z_buf[last - 1] if last > 0 else 0.0
                 centre = a_m - b_m / max(median, near)
@@ -213,7 +236,7 @@ if numba is not None:
                     if k == last - 1:
                         g_z += g_med
                     g_s_abs = w * g_nd
-                    _, _, _, use3d, gauss, u, v, ph_z, s, dx, dy, clamped = _pair(lin, prm, r, x, y, sm, near)
+                    _, _, _, use3d, gauss, u, v, ph_z, s, dx, dy, clamped = _pair(lin, prm, rho_cut, r, x, y, sm, near)
                     g_raw = 0.0 if clamped else g_alpha
                     g_prm[e, 3] += g_raw * gauss
                     g_rho = -0.5 * g_raw * prm[r, 3] * gauss
@@ -258,7 +281,10 @@ class _CompiledRaster(torch.autograd.Function):
                 kinv: Tensor, near: float, far: float) -> Tensor:
         n_rows = bins.counts.shape[0]
         out = np.zeros((n_rows, tile_size * tile_size, feats.shape[1] + RAW_EXTRA), dtype=_np(lin).dtype)
-        args = (_np(lin), _np(prm), _np(feats), _np(bins.splat_ids), _np(bins.offsets), _np(bins.counts),
+        prm_np = _np(prm)
+        # rho beyond which opacity * exp(-rho / 2) < ALPHA_MIN for sure (1e-4 of margin)
+        rho_cut = 2.0 * np.log(np.maximum(prm_np[:, 3].astype(np.float64), 1e-30) / ALPHA_MIN) + 1e-4
+        args = (_np(lin), prm_np, rho_cut, _np(feats), _np(bins.splat_ids), _np(bins.offsets), _np(bins.counts),
                 bins.tiles_x, bins.tiles_y, tile_size, width, height, _np(kinv).astype(np.float64), float(near), float(far))
         _with_threads(_forward, *args, out)
         ctx.args = args
@@ -274,7 +300,7 @@ class _CompiledRaster(torch.autograd.Function):
         dt = lin_np.dtype
         g_lin = np.zeros((m, 3, 6), dt)
         g_prm = np.zeros((m, 4), dt)
-        g_feats = np.zeros((m, ctx.args[2].shape[1]), dt)
+        g_feats = np.zeros((m, ctx.args[3].shape[1]), dt)
         _with_threads(_backward, *ctx.args, _np(grad).astype(dt, copy=False), g_lin, g_prm, g_feats)
         ids = ctx.splat_ids
         out = []
