@@ -65,28 +65,34 @@ def pyramid_l1(pred: Tensor, target: Tensor, pools: tuple[int, ...]) -> Tensor:
     return loss
 
 
-def _gaussian_window(size: int, sigma: float, channels: int, like: Tensor) -> Tensor:
+def _gaussian_taps(size: int, sigma: float, like: Tensor) -> Tensor:
+    """The normalised 1D Gaussian whose outer product is SSIM's window. [size]"""
     x = torch.arange(size, dtype=like.dtype, device=like.device) - (size - 1) / 2
     g = torch.exp(-x * x / (2 * sigma * sigma))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
+    return g / g.sum()
 
 
 def ssim(pred: Tensor, target: Tensor, window: int = 11, sigma: float = 1.5) -> Tensor:
-    """Mean SSIM (Gaussian window, constants for range 1) of [V, H, W, C] images."""
+    """Mean SSIM (Gaussian window, constants for range 1) of [V, H, W, C] images.
+
+    The window is separable, so the five local moments are blurred in one pass of a row and a
+    column filter (2 x 11 taps instead of 11 x 11, one convolution call for all five): the
+    same values to float rounding, a fraction of the photometric loss's cost per step."""
     x = pred.permute(0, 3, 1, 2)
     y = target.permute(0, 3, 1, 2)
     c = x.shape[1]
-    w = _gaussian_window(window, sigma, c, x)
+    g = _gaussian_taps(window, sigma, x)
     pad = window // 2
-
-    def blur(t: Tensor) -> Tensor:
-        return F.conv2d(F.pad(t, (pad,) * 4, mode="reflect"), w, groups=c)
-
-    mx, my = blur(x), blur(y)
-    sxx = blur(x * x) - mx * mx
-    syy = blur(y * y) - my * my
-    sxy = blur(x * y) - mx * my
+    moments = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # [V, 5C, H, W]
+    k = moments.shape[1]
+    blurred = F.conv2d(F.pad(moments, (pad, pad, 0, 0), mode="reflect"), g.reshape(1, 1, 1, -1).expand(k, 1, 1, window),
+                       groups=k)
+    blurred = F.conv2d(F.pad(blurred, (0, 0, pad, pad), mode="reflect"), g.reshape(1, 1, -1, 1).expand(k, 1, window, 1),
+                       groups=k)
+    mx, my, bxx, byy, bxy = blurred.split(c, dim=1)
+    sxx = bxx - mx * mx
+    syy = byy - my * my
+    sxy = bxy - mx * my
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
     return s.mean()
