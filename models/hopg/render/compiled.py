@@ -68,7 +68,13 @@ if numba is not None:
         dy = x * lin[r, 0, 5] + y * lin[r, 1, 5] + lin[r, 2, 5]
         ndotr = abs(s)
         rho2d = dx * dx + dy * dy
-        use3d = (ph_x * ph_x + ph_y * ph_y <= rho2d * ph_z * ph_z) and ph_z != 0.0 and ndotr >= steep_min
+        num3d = ph_x * ph_x + ph_y * ph_y
+        den3d = ph_z * ph_z
+        use3d = num3d <= rho2d * den3d and ph_z != 0.0 and ndotr >= steep_min
+        # Most pairs of a tile's list miss its pixel: rejected (surely below ALPHA_MIN, rho_cut
+        # has a margin) before any division or exp.
+        if (num3d > rho_cut[r] * den3d) if use3d else (rho2d > rho_cut[r]):
+            return 0.0, 1.0, ndotr, use3d, 0.0, 0.0, 0.0, ph_z, s, dx, dy, True
         u = 0.0
         v = 0.0
         if use3d:
@@ -79,8 +85,6 @@ if numba is not None:
         else:
             rho = rho2d
             z = prm[r, 2]
-        if rho > rho_cut[r]:  # surely below ALPHA_MIN (rho_cut has a margin): no exp needed
-            return 0.0, 1.0, ndotr, use3d, 0.0, u, v, ph_z, s, dx, dy, True
         gauss = math.exp(-0.5 * rho)
         alpha_raw = prm[r, 3] * gauss
         if alpha_raw >= ALPHA_MIN and z > near:
@@ -116,11 +120,13 @@ if numba is not None:
             view = t // n_tiles
             w_buf = np.empty(k_n)
             z_buf = np.empty(k_n)
+            acc = np.empty(nf)
             for p in range(ts * ts):
                 x, y = _pixel_xy(t, p, n_tiles, tiles_x, ts)
                 if x >= width or y >= height:
                     continue  # tiles overhang the image; those pixels are cropped
                 sm = _steep_min(kinv, view, x, y)
+                acc[:] = 0.0
                 trans = 1.0
                 last = 0
                 depth_sum = 0.0
@@ -135,7 +141,7 @@ if numba is not None:
                         if trans > 0.5:
                             last = k + 1
                         for c in range(nf):
-                            out[t, p, c] += w * feats[r, c]
+                            acc[c] += w * feats[r, c]
                         depth_sum += w * z
                         ndotr_sum += w * ndotr
                         trans *= 1.0 - alpha
@@ -154,6 +160,8 @@ if numba is not None:
                     wsum += w_buf[k]
                     m1 += w_buf[k] * m
                     m2 += w_buf[k] * m * m
+                for c in range(nf):
+                    out[t, p, c] = acc[c]
                 out[t, p, nf] = 1.0 - trans
                 out[t, p, nf + 1] = depth_sum
                 out[t, p, nf + 2] = ndotr_sum
