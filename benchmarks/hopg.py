@@ -201,9 +201,10 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
                      f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}",
                      f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}",
                      format_regions({r: {"psnr_db": m[f"heldout_psnr_db_{r}"], "error_share": m[f"heldout_error_share_{r}"]}
-                                     for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m})])
+                                     for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m}),
+                     f"{m.get('object_frames_kept_from_input', float('nan')):.0f}"])
     rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1 (no target)", "", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
-                 "tet closer to 100 than surface", ""])
+                 "tet closer to 100 than surface", "", ""])
     note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed {seed}, object {obj}; 4 held-out views; "
             f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
     return rows, note
@@ -393,7 +394,8 @@ def main() -> None:
                       "object rot about / off its symmetry axis (deg)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
                       "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)",
-                      "held-out PSNR by region, dB (share of the error)"]
+                      "held-out PSNR by region, dB (share of the error)",
+                      "object frames kept from input (held-out error)"]
             table = markdown_table(header, job)
             print(table)
             print(note)
