@@ -139,7 +139,8 @@ def test_antialias_keeps_the_alpha_mass_of_a_tiny_splat() -> None:
                   lowpass_var=LOWPASS_VAR)
     assert (wide.alpha[0] > ALPHA_MIN).sum() > 2 * (aa.alpha[0] > ALPHA_MIN).sum()
     big = _facing_splat(0.6, (0.2, 0.1), (0.05, -0.03, 2.0), 0.8)
-    assert torch.equal(render(*big, w2c, K, W, H, backend="tile", antialias=True).alpha, render(*big, w2c, K, W, H).alpha)
+    assert torch.equal(render(*big, w2c, K, W, H, backend="tile", antialias=True).alpha,
+                       render(*big, w2c, K, W, H, backend="tile").alpha)
     with pytest.raises(ValueError, match="positive"):
         render(*big, w2c, K, W, H, backend="tile", lowpass_var=0.0)
 
