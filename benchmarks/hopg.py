@@ -23,10 +23,15 @@
    cpu profile's iterations before (60) and now (200), with and without the pull-back, and the
    paper's 1000.
 
+5. ``--parts profile``: one ``cpu``-profile job step (5 frames x 3 views, two hands, key light;
+   ``hopg_step_profile.py``) broken down by part, forward and backward apart, in ms. With
+   ``--baseline REV`` the same measurement of the code at git revision REV runs beside it (a
+   temporary worktree, this harness) and the table shows both and their ratio.
+
 ``--from-gt`` starts the fit at the GT poses (how far the model's own optimum lies from them) and
 ``--set KEY=VALUE`` overrides a FitConfig setting of the fit (a schedule variant, one command).
 
-Usage: python benchmarks/hopg.py [--parts step,fit,job,collision] [--ablations] [--quick] [--steps 300] [--size 128]
+Usage: python benchmarks/hopg.py [--parts step,fit,job,collision,profile] [--baseline REV] [--ablations] [--quick] [--steps 300] [--size 128]
        [--views-per-frame 4] [--points 3000] [--seed 17] [--from-gt] [--set KEY=VALUE ...] [--threads 1]
        [--job-seed 5] [--job-object random|box|mug|blob|tool|torus|...]
 Without ``--quick`` the tables are appended to benchmarks/RESULTS.md.
@@ -196,9 +201,10 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
                      f"{m.get('surface_accuracy_mm_median', float('nan')):.2f}", f"{m.get('object_albedo_psnr_db', float('nan')):.2f}",
                      f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}",
                      format_regions({r: {"psnr_db": m[f"heldout_psnr_db_{r}"], "error_share": m[f"heldout_error_share_{r}"]}
-                                     for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m})])
+                                     for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m}),
+                     f"{m.get('object_frames_kept_from_input', float('nan')):.0f}"])
     rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1 (no target)", "", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
-                 "tet closer to 100 than surface", ""])
+                 "tet closer to 100 than surface", "", ""])
     note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed {seed}, object {obj}; 4 held-out views; "
             f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
     return rows, note
@@ -257,6 +263,33 @@ def collision_rows(root: Path, quick: bool) -> tuple[list[list[str]], str]:
     return rows, note
 
 
+def profile_section(baseline: str | None, reps: int) -> tuple[str, str]:
+    """The step profile of this tree (and of ``baseline`` beside it): (table, note)."""
+    import hopg_step_profile as hsp
+
+    runs = {}
+    order = ([("baseline", baseline)] if baseline else []) + [("this tree", None)]
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, rev in order:
+            runs[label] = hsp.measure_revision(rev, Path(tmp), reps)
+    now = runs["this tree"]
+    base = runs.get("baseline")
+    rows = hsp.comparison_rows(now, base)
+    header = ["part", "fwd ms", "bwd ms", "total ms", "share", "top-level ops"]
+    if base:
+        header = ["part", "baseline ms (fwd / bwd)", "now ms (fwd / bwd)", "now / baseline", "share now", "ops baseline -> now"]
+    steps = now["profile"]["steps"]
+    note = (f"One cpu-profile step = 5 frames x 3 views at 128 px, two hands, key light, backdrop, normal-depth term on "
+            f"one of the {steps} profiled steps (the profile's every second step); capture 21 views x 10 frames, seed 5; "
+            f"step counter at 100 (poses move). 1 torch thread. Times are each op's own CPU time in a profiled run "
+            f"(means over {steps} steps); backward ops are counted to the part whose forward op made them. "
+            f"Unprofiled steps, wall / process CPU ms: this tree {[round(w) for w in now['walls_ms']]} / "
+            f"{[round(w) for w in now.get('cpus_ms', [])]}"
+            + (f"; baseline ({baseline}) {[round(w) for w in base['walls_ms']]} / {[round(w) for w in base.get('cpus_ms', [])]}"
+               if base else "") + ". The two trees run one after the other in child processes of one run.")
+    return markdown_table(header, rows), note
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny sizes, nothing appended")
@@ -279,6 +312,8 @@ def main() -> None:
     ap.add_argument("--appearances", default=DEFAULT_APPEARANCES, help="appearance models of the fit part")
     ap.add_argument("--step-reps", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
+    ap.add_argument("--baseline", help="with --parts profile: a git revision profiled beside this tree")
+    ap.add_argument("--profile-reps", type=int, default=4, help="unprofiled steps timed per tree (--parts profile)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.quick:
@@ -345,6 +380,13 @@ def main() -> None:
             print(note)
             if not args.quick:
                 append_results("HOPG offline collision phase (benchmarks/hopg.py --parts collision)", table + "\n\n" + note)
+        if "profile" in parts:
+            table, note = profile_section(args.baseline, 2 if args.quick else args.profile_reps)
+            print(table)
+            print(note)
+            if not args.quick:
+                append_results("HOPG step profile by part, cpu profile (benchmarks/hopg.py --parts profile)",
+                               table + "\n\n" + note)
         if "job" in parts:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only,
                                  args.job_seed, args.job_object)
@@ -352,7 +394,8 @@ def main() -> None:
                       "object rot about / off its symmetry axis (deg)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
                       "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)",
-                      "held-out PSNR by region, dB (share of the error)"]
+                      "held-out PSNR by region, dB (share of the error)",
+                      "object frames kept from input (held-out error)"]
             table = markdown_table(header, job)
             print(table)
             print(note)
