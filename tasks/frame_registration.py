@@ -20,8 +20,8 @@ import numpy as np
 import open3d as o3d
 
 from tasks.fusion import voxel_average
-from tasks.icp import (IcpConfig, _cloud, _register, camera_rays, degenerate_directions, point_to_plane_hessian,
-                       unproject)
+from tasks.icp import (IcpConfig, _cloud, _register, _step, camera_rays, degenerate_directions,
+                       point_to_plane_hessian, unproject)
 from tasks.tracking_types import ObservationSource, WindowPredictions
 
 
@@ -72,7 +72,7 @@ def _motion(moving: o3d.geometry.PointCloud, fixed: o3d.geometry.PointCloud, ini
     reg = _register(moving, fixed, np.linalg.inv(init_motion), icp)  # maps moving's points onto fixed's
     motion = np.linalg.inv(np.asarray(reg.transformation))
     corr = np.asarray(reg.correspondence_set)
-    angle = np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3]) - 1) / 2, -1, 1)))
+    angle, _ = _step(motion, np.eye(4))
     well = (reg.fitness >= config.min_fitness and reg.inlier_rmse <= config.max_rmse_m
             and angle <= config.max_step_deg and len(corr) >= 6)
     if well:

@@ -68,16 +68,19 @@ class VoxelGrid:
         return g + self.origin
 
 
-def project_distorted(cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Camera-frame points [N, 3] (z > 0) -> pixels [N, 2] through OpenCV's 5-term distortion
-    (k1, k2, p1, p2, k3); the same model as cv2.projectPoints, ~20x faster on a voxel grid."""
+def project_distorted(cam, K, dist):
+    """Camera-frame points [..., 3] (z > 0) -> pixels [..., 2] through OpenCV's 5-term distortion
+    (k1, k2, p1, p2, k3); the same model as cv2.projectPoints, ~20x faster on a voxel grid. NumPy
+    arrays or torch tensors (the stereo sweep projects millions of points); z is clamped at 1e-6."""
+    stack = torch.stack if isinstance(cam, torch.Tensor) else np.stack
     k1, k2, p1, p2, k3 = dist[:5]
-    x, y = cam[:, 0] / cam[:, 2], cam[:, 1] / cam[:, 2]
+    z = cam[..., 2].clip(1e-6, None)
+    x, y = cam[..., 0] / z, cam[..., 1] / z
     r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)
+    return stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], -1)
 
 
 def rig_focus(world_to_cam: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as Fn
 
 from storage.cameras import pixel_rays
+from tasks.host_consensus import project_distorted
 from tasks.tracking_types import DepthCameras
 
 
@@ -67,19 +68,6 @@ class StereoConfig:
     """A refined pixel is kept for tracking when this many other views agree with it (COLMAP's
     geometric filter); measured on held-out captures this keeps about half the object's pixels at a
     median error of 2-3 mm, against 5-6 mm and a 3 cm tail unfiltered."""
-
-
-def _project(cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
-    """Camera-frame points [..., 3] -> pixels [..., 2], OpenCV's 5-term distortion (as
-    tasks.host_consensus.project_distorted, in torch for the sweep's millions of points)."""
-    k1, k2, p1, p2, k3 = dist[:5]
-    z = cam[..., 2].clamp_min(1e-6)
-    x, y = cam[..., 0] / z, cam[..., 1] / z
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return torch.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], dim=-1)
 
 
 def choose_neighbours(world_to_cam: np.ndarray, count: int, min_angle_deg: float,
@@ -148,6 +136,7 @@ class StereoRefiner:
         V, _, h, w = feats.shape
         out, refined = d0.clone(), torch.zeros_like(fg)
         D = len(offsets)
+        maps = torch.cat([feats, d0[:, None]], dim=1)  # what a neighbour is sampled for: features, depth
         for v in range(V):
             idx = torch.nonzero(fg[v].flatten()).flatten()
             if len(idx) == 0 or not self.neighbours[v]:
@@ -161,8 +150,8 @@ class StereoRefiner:
             for n in self.neighbours[v]:
                 Rn, tn = self.w2c[n, :3, :3], self.w2c[n, :3, 3]
                 cam_n = world @ Rn.T + tn
-                uv = _project(cam_n, self.K[n], self.dist[n])
-                sampled = self._sample(torch.cat([feats[n], d0[n][None]]), uv)  # [P, D, C + 1]
+                uv = project_distorted(cam_n, self.K[n], self.dist[n])
+                sampled = self._sample(maps[n], uv)  # [P, D, C + 1]
                 diff = (sampled[..., :-1] - ref).abs().clamp(max=cfg.truncation)
                 cost = diff[..., :3].mean(-1) + cfg.gradient_weight * diff[..., 3:].mean(-1)
                 seen = sampled[..., -1]
@@ -182,9 +171,7 @@ class StereoRefiner:
             pad = cfg.window // 2
             num = Fn.avg_pool2d(vol.view(D, 1, h, w), cfg.window, 1, pad, count_include_pad=False).view(D, -1)
             den = Fn.avg_pool2d(has.view(D, 1, h, w), cfg.window, 1, pad, count_include_pad=False).view(D, -1)
-            agg = (num[:, idx] / den[:, idx].clamp_min(1e-6)).T  # [P, D]
-            complete = torch.ones(len(idx), dtype=torch.bool)
-            a = agg[complete]
+            a = (num[:, idx] / den[:, idx].clamp_min(1e-6)).T  # [P, D]
             j = a.argmin(dim=1)
             lowest = a.gather(1, j[:, None])[:, 0]
             median = a.median(dim=1).values
@@ -194,7 +181,7 @@ class StereoRefiner:
             curvature = cl - 2 * lowest + cr
             sub = torch.where(curvature > 1e-9, 0.5 * (cl - cr) / curvature.clamp_min(1e-9), torch.zeros_like(lowest))
             offset = offsets[0] + (j.float() + sub.clamp(-0.5, 0.5)) * (offsets[1] - offsets[0])
-            pix = idx[complete][clear]
+            pix = idx[clear]
             out[v].view(-1)[pix] = d0[v].flatten()[pix] + offset[clear]
             refined[v].view(-1)[pix] = True
         return out, refined
@@ -214,7 +201,7 @@ class StereoRefiner:
                 if n == v:
                     continue
                 cam = world @ self.w2c[n, :3, :3].T + self.w2c[n, :3, 3]
-                seen = self._sample(d[n][None], _project(cam, self.K[n], self.dist[n])[None])[0, :, 0]
+                seen = self._sample(d[n][None], project_distorted(cam, self.K[n], self.dist[n])[None])[0, :, 0]
                 count[v] += (torch.nan_to_num((seen - cam[:, 2]).abs(), nan=1.0) < self.config.consistency_m).float()
         count[d.flatten(1) <= 0] = 0
         return count.view(V, h, w).numpy()
