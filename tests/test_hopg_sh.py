@@ -77,3 +77,15 @@ def test_diffuse_of_rotated_object_under_fixed_light_matches_rotated_normals() -
     np.testing.assert_allclose(colour.numpy(), expected.numpy(), atol=1e-5)
     # ... and it differs from the unrotated shading (the test would be vacuous otherwise).
     assert (app.diffuse(local) - colour).abs().max() > 0.05
+
+
+def test_band_basis_is_the_full_basis_restricted_to_those_bands_and_differentiable() -> None:
+    from models.hopg.sh import band_slice, sh_band_basis
+
+    d = torch.nn.functional.normalize(torch.randn(30, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64), dim=-1)
+    full = sh_basis(d, 4)
+    torch.testing.assert_close(sh_band_basis(d, (1, 2, 4)), torch.cat([full[:, band_slice(l)] for l in (1, 2, 4)], -1))
+    # Y_3^0 in closed form: k (5 z^3 - 3 z) with k = sqrt(7 / (16 pi))
+    torch.testing.assert_close(sh_basis(d, 3)[:, 12],
+                               math.sqrt(7 / (16 * math.pi)) * (5 * d[:, 2] ** 3 - 3 * d[:, 2]))
+    assert torch.autograd.gradcheck(lambda v: sh_band_basis(v, (0, 2, 3)), d[:4].clone().requires_grad_(True))

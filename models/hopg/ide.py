@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .sh import band_slice, sh_basis
+from .sh import sh_band_basis
 
 
 def ide_bands(levels: int) -> list[int]:
@@ -41,6 +41,6 @@ def integrated_directional_encoding(directions: Tensor, roughness: Tensor, level
         Attenuated real SH features, band by band. [..., ide_dim(levels)]
     """
     bands = ide_bands(levels)
-    basis = sh_basis(directions, max(bands))
-    parts = [ide_attenuation(l, roughness)[..., None] * basis[..., band_slice(l)] for l in bands]
-    return torch.cat(parts, dim=-1)
+    basis = sh_band_basis(directions, tuple(bands))
+    l = torch.tensor([l for l in bands for _ in range(2 * l + 1)], dtype=basis.dtype, device=basis.device)
+    return torch.exp(-0.5 * l * (l + 1) * roughness[..., None]) * basis  # ide_attenuation, every band at once

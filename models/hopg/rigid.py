@@ -6,42 +6,75 @@ import torch
 from torch import Tensor
 
 
+def _rotation_from_outer_operator() -> Tensor:
+    """[16, 9]: the entries of q q^T (w, x, y, z order) -> the rotation matrix of a unit q, row-major."""
+    w, x, y, z = range(4)
+    terms = {  # R entry -> (i, j, coefficient) of q_i q_j
+        0: [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)], 1: [(x, y, 2), (w, z, -2)], 2: [(x, z, 2), (w, y, 2)],
+        3: [(x, y, 2), (w, z, 2)], 4: [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)], 5: [(y, z, 2), (w, x, -2)],
+        6: [(x, z, 2), (w, y, -2)], 7: [(y, z, 2), (w, x, 2)], 8: [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)],
+    }
+    C = torch.zeros(16, 9, dtype=torch.float64)
+    for entry, products in terms.items():
+        for i, j, k in products:
+            C[4 * i + j, entry] += k
+    return C
+
+
+_ROTATION_FROM_OUTER = _rotation_from_outer_operator()
+
+
 def quat_to_matrix(quats: Tensor) -> Tensor:
-    """Unit (normalised here) quaternions wxyz [..., 4] -> rotation matrices [..., 3, 3]."""
+    """Unit (normalised here) quaternions wxyz [..., 4] -> rotation matrices [..., 3, 3].
+
+    Each entry is a quadratic form of q (``1 - 2(y^2 + z^2) = w^2 + x^2 - y^2 - z^2`` on the
+    unit sphere): one outer product and one matrix product."""
     q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(*q.shape[:-1], 3, 3)
+    outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16)
+    return (outer @ _ROTATION_FROM_OUTER.to(q)).reshape(*q.shape[:-1], 3, 3)
+
+
+def _quat_rows_operator() -> Tensor:
+    """[16, 10]: (1, m00, m01, ..., m22) -> the symmetric 4x4 matrix whose row i is 4 q_i q
+    (Bar-Itzhack), rows in (w, x, y, z) order."""
+    A = torch.zeros(4, 4, 10, dtype=torch.float64)
+
+    def put(i: int, j: int, *terms: tuple[int, float]) -> None:
+        for k, v in terms:
+            A[i, j, k] += v
+            if i != j:
+                A[j, i, k] += v
+
+    m = {f"{r}{c}": 1 + 3 * r + c for r in range(3) for c in range(3)}  # column of m_rc
+    put(0, 0, (0, 1), (m["00"], 1), (m["11"], 1), (m["22"], 1))
+    put(1, 1, (0, 1), (m["00"], 1), (m["11"], -1), (m["22"], -1))
+    put(2, 2, (0, 1), (m["00"], -1), (m["11"], 1), (m["22"], -1))
+    put(3, 3, (0, 1), (m["00"], -1), (m["11"], -1), (m["22"], 1))
+    put(0, 1, (m["21"], 1), (m["12"], -1))
+    put(0, 2, (m["02"], 1), (m["20"], -1))
+    put(0, 3, (m["10"], 1), (m["01"], -1))
+    put(1, 2, (m["01"], 1), (m["10"], 1))
+    put(1, 3, (m["02"], 1), (m["20"], 1))
+    put(2, 3, (m["12"], 1), (m["21"], 1))
+    return A.reshape(16, 10)
+
+
+_QUAT_ROWS = _quat_rows_operator()
 
 
 def matrix_to_quat(rotations: Tensor) -> Tensor:
     """Rotation matrices [..., 3, 3] -> unit quaternions wxyz [..., 4] with w >= 0.
 
-    Uses the largest of the four candidate denominators per matrix (stable everywhere).
+    Row i of Bar-Itzhack's symmetric matrix is 4 q_i q, linear in the matrix entries; the row
+    with the largest diagonal entry (the largest |q_i|) is normalised (stable everywhere), in a
+    few tensor operations for any batch.
     """
-    m = rotations
-    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
-    cands = torch.stack([
-        1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22,
-    ], dim=-1)
-    best = cands.argmax(dim=-1)
-    s = torch.sqrt(cands.clamp_min(1e-12)) * 2  # 4 * (the chosen component)
-    qs = [
-        torch.stack([s[..., 0] / 4, (m[..., 2, 1] - m[..., 1, 2]) / s[..., 0],
-                     (m[..., 0, 2] - m[..., 2, 0]) / s[..., 0], (m[..., 1, 0] - m[..., 0, 1]) / s[..., 0]], -1),
-        torch.stack([(m[..., 2, 1] - m[..., 1, 2]) / s[..., 1], s[..., 1] / 4,
-                     (m[..., 0, 1] + m[..., 1, 0]) / s[..., 1], (m[..., 0, 2] + m[..., 2, 0]) / s[..., 1]], -1),
-        torch.stack([(m[..., 0, 2] - m[..., 2, 0]) / s[..., 2], (m[..., 0, 1] + m[..., 1, 0]) / s[..., 2],
-                     s[..., 2] / 4, (m[..., 1, 2] + m[..., 2, 1]) / s[..., 2]], -1),
-        torch.stack([(m[..., 1, 0] - m[..., 0, 1]) / s[..., 3], (m[..., 0, 2] + m[..., 2, 0]) / s[..., 3],
-                     (m[..., 1, 2] + m[..., 2, 1]) / s[..., 3], s[..., 3] / 4], -1),
-    ]
-    q = torch.stack(qs, dim=-2).gather(-2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
+    flat = rotations.reshape(*rotations.shape[:-2], 9)
+    rows = (torch.cat([torch.ones_like(flat[..., :1]), flat], -1) @ _QUAT_ROWS.to(flat).T).reshape(*flat.shape[:-1], 4, 4)
+    best = rows.diagonal(dim1=-2, dim2=-1).argmax(dim=-1)
+    q = rows.gather(-2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
     q = torch.where(q[..., :1] < 0, -q, q)
-    return q / q.norm(dim=-1, keepdim=True)
+    return q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
 def frame_from_normals(normals: Tensor) -> Tensor:

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..rigid import quat_to_matrix
 from .types import ALPHA_MAX, ALPHA_MIN, RenderInputs
 
 #: Bounding boxes are padded by this many pixels so rounding never drops a pixel
@@ -56,25 +57,12 @@ class ProjectedSplats:
     valid: Tensor
 
 
-def quat_to_rotmat(quats: Tensor) -> Tensor:
-    """Rotation matrices from unit quaternions (wxyz). [N, 4] -> [N, 3, 3]."""
-    w, x, y, z = quats.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(quats.shape[:-1] + (3, 3))
-
-
 def project_splats(inp: RenderInputs) -> ProjectedSplats:
     """Move every splat into every camera and build its ray-splat intersection map."""
     R = inp.world_to_cam[:, :3, :3]
     t = inp.world_to_cam[:, :3, 3]
     mu_c = torch.einsum("vij,nj->vni", R, inp.means) + t[:, None, :]
-    rot_c = torch.einsum("vij,njk->vnik", R, quat_to_rotmat(inp.quats))
+    rot_c = torch.einsum("vij,njk->vnik", R, quat_to_matrix(inp.quats))
     t_u = rot_c[..., 0] * inp.scales[None, :, 0:1]
     t_v = rot_c[..., 1] * inp.scales[None, :, 1:2]
     normals = rot_c[..., 2]
@@ -243,7 +231,7 @@ def lowpass_compensation(inp: RenderInputs) -> Tensor:
     R, t = inp.world_to_cam[:, :3, :3], inp.world_to_cam[:, :3, 3]
     mu = torch.einsum("vij,nj->vni", R, inp.means) + t[:, None]  # [V, N, 3]
     z = mu[..., 2].clamp_min(inp.near)
-    rot = quat_to_rotmat(inp.quats)  # [N, 3, 3]
+    rot = quat_to_matrix(inp.quats)  # [N, 3, 3]
     fx, fy = inp.K[:, 0, 0, None], inp.K[:, 1, 1, None]
 
     def screen(axis: Tensor) -> Tensor:  # Jacobian of the projection times a world tangent vector [N, 3]

@@ -37,7 +37,7 @@ from dataclasses import fields, replace
 import torch
 from torch import Tensor
 
-from .geometry import quat_to_rotmat
+from ..rigid import quat_to_matrix
 from .types import HIT_EPS, PGSR_EPS, RenderInputs, RenderOutput, prepare_inputs
 
 
@@ -73,7 +73,7 @@ def render_gsplat(inp: RenderInputs, tile_size: int = 16) -> RenderOutput:
     dtype = inp.means.dtype
     R = inp.world_to_cam[:, :3, :3]
     mu_c = torch.einsum("vij,nj->vni", R, inp.means) + inp.world_to_cam[:, None, :3, 3]
-    normals = torch.einsum("vij,nj->vni", R, quat_to_rotmat(inp.quats)[..., 2])
+    normals = torch.einsum("vij,nj->vni", R, quat_to_matrix(inp.quats)[..., 2])
     plane_dist = (normals * mu_c).sum(-1).abs()
     onehot = torch.nn.functional.one_hot(inp.labels, nl).to(dtype)
     feats = torch.cat(
