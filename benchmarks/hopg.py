@@ -202,12 +202,18 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
                      f"{m.get('hand_volume_kept_pct_mean', float('nan')):.2f} / {m.get('hand_volume_kept_pct_min', float('nan')):.2f}",
                      format_regions({r: {"psnr_db": m[f"heldout_psnr_db_{r}"], "error_share": m[f"heldout_error_share_{r}"]}
                                      for r in ("background", "hands", "object", "edges") if f"heldout_psnr_db_{r}" in m}),
-                     f"{m.get('object_frames_kept_from_input', float('nan')):.0f}"])
+                     f"{m.get('object_frames_kept_from_input', float('nan')):.0f}", phase_seconds(m)])
     rows.append(["target (issue 7)", "minutes", "", ">= 30", "<= 0.5 / <= 1 (no target)", "", "<= 4, < half", "<= 1", "<= 2.35", "decomposed > baseline",
-                 "tet closer to 100 than surface", "", ""])
+                 "tet closer to 100 than surface", "", "", "<= 300 s in all (issue 35)"])
     note = (f"Capture: {views} views x {frames} frames at {size} px, two hands, seed {seed}, object {obj}; 4 held-out views; "
             f"profile {profile.name}: {profile.steps} steps x 5 frames x {profile.views_per_frame} views.")
     return rows, note
+
+
+def phase_seconds(m: dict) -> str:
+    """The job's wall seconds by phase (``seconds_<phase>`` metrics), largest first."""
+    phases = {k[len("seconds_"):]: v for k, v in m.items() if k.startswith("seconds_") and k != "seconds_per_step"}
+    return ", ".join(f"{k} {v:.0f}" for k, v in sorted(phases.items(), key=lambda kv: -kv[1]))
 
 
 def symmetry_split(m: dict) -> str:
@@ -395,7 +401,7 @@ def main() -> None:
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
                       "object albedo PSNR (dB)", "hand volume kept mean / min (% of GT)",
                       "held-out PSNR by region, dB (share of the error)",
-                      "object frames kept from input (held-out error)"]
+                      "object frames kept from input (held-out error)", "job seconds by phase"]
             table = markdown_table(header, job)
             print(table)
             print(note)

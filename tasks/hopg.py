@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -297,7 +298,9 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
                     weights: LossWeights | None, appearance: str, collisions: bool, arap: ArapKind, train: list[int],
                     held_out: list[int], config_hash: str, device: str, cache_dir: Path, progress: bool,
                     stop_after: int | None) -> dict[str, Any]:
+    clock = _PhaseClock()
     fit = build_fit(inputs, prof, seed, weights, appearance, collisions, train, device, cache_dir, arap)
+    clock.mark("build")
     ckpt = files_dir(run) / CHECKPOINT
     resumed_from = 0
     if ckpt.is_file():
@@ -320,6 +323,7 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
             fit.run(end, on_step=lambda f: (on_step(f), bar.update(task, completed=f.step_index)))
     else:
         fit.run(end, on_step=on_step)
+    clock.mark("steps")
     if fit.step_index < prof.steps:
         fit.save(ckpt)
         return {"capture_id": capture.capture_id, "run_id": run.run_id, "stopped_at_step": fit.step_index,
@@ -327,16 +331,21 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
     if fit.hands is not None and collisions and not (fit.collisions and fit.collisions[-1]["step"] == fit.step_index):
         fit.resolve_collisions()  # the last offline phase, after the last step
         fit.save(ckpt)
+    clock.mark("collisions")
     # Never worse than the input: per frame, the object pose with the lower held-out error stays.
     choice = keep_better_object_poses(fit, held_out) if held_out else None
+    clock.mark("pose_choice")
     if choice is not None:
         log.info("hopg %s: %s", capture.capture_id, choice.summary())
     metrics, renders = evaluate_fit(fit, inputs, capture, held_out, train)
     if choice is not None:
         metrics.update(choice.metrics())
+    clock.mark("evaluation")
     mesh = object_mesh_from_fit(fit, inputs, prof)
+    clock.mark("mesh")
     if capture.has_ground_truth and len(mesh.vertices):
         metrics.update(surface_accuracy(fit, mesh, capture, prof.tsdf_frame_stride))
+        clock.mark("surface_accuracy")
     metrics.update({"steps": fit.step_index, "seconds_per_step": float(np.median(fit.step_seconds)) if fit.step_seconds else 0.0,
                     "pruned_splats": fit.pruned})
     with run.write_stage(HOPG_STAGE, config_hash=config_hash) as group:
@@ -349,10 +358,29 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
     with run.write_stage(EXPORT_STAGE, config_hash=config_hash) as group:
         exported = write_export_group(group, fit, mesh, files, run)
     exported["preview_png"] = str(write_preview(fit, inputs, held_out or train, files / "hopg_preview.png"))
+    clock.mark("write")
+    metrics.update(clock.metrics())
     run.set_metrics({f"hopg.{k}": v for k, v in metrics.items()})
     ckpt.unlink(missing_ok=True)
     return {"capture_id": capture.capture_id, "run_id": run.run_id, "source": inputs.source,
             "resumed_from_step": resumed_from, **metrics, **exported, "notes": "; ".join(inputs.notes) or "-"}
+
+
+class _PhaseClock:
+    """Wall seconds of the job's phases (``seconds_<phase>`` metrics): where a job's minutes go
+    besides its steps (the tet proxies, the collision phase, evaluation, the mesh)."""
+
+    def __init__(self) -> None:
+        self.last = time.perf_counter()
+        self.seconds: dict[str, float] = {}
+
+    def mark(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.seconds[phase] = self.seconds.get(phase, 0.0) + now - self.last
+        self.last = now
+
+    def metrics(self) -> dict[str, float]:
+        return {f"seconds_{k}": v for k, v in self.seconds.items()}
 
 
 # ---- evaluation ------------------------------------------------------------------------------------
