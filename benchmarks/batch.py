@@ -94,22 +94,85 @@ def metric_medians(results: list[dict]) -> list[list[str]]:
     return rows
 
 
+#: "No worse" allows this much (float rounding of a 300-step fit; a real regression is larger).
+NO_WORSE_DEG, NO_WORSE_MM = 0.05, 0.05
+
+
+def gate_report(home: Path) -> str:
+    """Per capture of the batch in data root ``home``: the object error after ICP (HOPG's input
+    poses) and after HOPG, and the quality gate's verdict on the GT-free checks alone against its
+    verdict on the ground-truth limits (the gate re-run on the committed runs: ``assess_run``).
+
+    Returns markdown: the per-capture table, the share no worse after HOPG, and the 2 x 2 table."""
+    from storage.asset_store import AssetStore
+    from storage.capture_store import CaptureStore
+    from tasks.quality import HOPG_STAGE, assess_run
+
+    captures, assets = CaptureStore(home / "captures"), AssetStore(home / "assets")
+    rows, verdicts, no_worse, compared = [], Counter(), 0, 0
+    for cid in sorted(c for c in captures.list() if c.startswith("bench-")):
+        runs = assets.list_runs(cid)
+        if not runs:
+            rows.append([cid, "no run", "", "", "", "", "", ""])
+            continue
+        run = assets.open_run(*runs[-1], mode="r")
+        report = assess_run(run, captures.open(cid))
+        free = [c for c in report.checks if c.kind == "self" and not c.passed]
+        truth = [c for c in report.checks if c.kind == "gt" and not c.passed]
+        free_ok, truth_ok = not free, not truth and any(c.kind == "gt" for c in report.checks)
+        verdicts[(free_ok, truth_ok)] += 1
+        m = run.read_stage(HOPG_STAGE).attrs.get("metrics", {}) if run.has_stage(HOPG_STAGE) else {}
+        cells = ["", "", ""]
+        if "object_rotation_err_deg_before" in m:
+            rb, ra = m["object_rotation_err_deg_before"], m["object_rotation_err_deg_after"]
+            tb, ta = m["object_translation_err_mm_before"], m["object_translation_err_mm_after"]
+            ok = ra <= rb + NO_WORSE_DEG and ta <= tb + NO_WORSE_MM
+            compared += 1
+            no_worse += ok
+            cells = [f"{rb:.2f} -> {ra:.2f}", f"{tb:.2f} -> {ta:.2f}", "yes" if ok else "**no**"]
+        kept = m.get("object_frames_kept_from_input")
+        rows.append([cid, *cells, "" if kept is None else f"{kept:.0f}",
+                     "pass" if free_ok else f"fail: {free[0].message}", "pass" if truth_ok else
+                     f"fail: {truth[0].message}" if truth else "fail: no ground-truth checks"])
+    table = markdown_table(["capture", "object rot after ICP -> after HOPG (deg)", "trans (mm)", "no worse",
+                            "frames kept from ICP (held-out error)", "GT-free gate", "ground-truth limits"], rows)
+    n = sum(verdicts.values())
+    agree = verdicts[(True, True)] + verdicts[(False, False)]
+    two_by_two = markdown_table(["", "ground-truth limits pass", "ground-truth limits fail"],
+                                [["GT-free gate passes", str(verdicts[(True, True)]), str(verdicts[(True, False)])],
+                                 ["GT-free gate fails", str(verdicts[(False, True)]), str(verdicts[(False, False)])]])
+    lines = [table, "",
+             f"HOPG no worse than ICP (rotation within {NO_WORSE_DEG} deg and translation within {NO_WORSE_MM} mm of "
+             f"its input): {no_worse}/{compared}" + (f" = {no_worse / compared:.0%} (aim >= 90 %)" if compared else ""),
+             "", two_by_two, "",
+             f"Verdicts agree on {agree}/{n}" + (f" = {agree / n:.0%} (aim >= 95 %)" if n else "")
+             + f"; captures failing the ground-truth limits that pass the GT-free gate: {verdicts[(True, False)]} (aim 0)."]
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--captures", type=int, default=4)
     parser.add_argument("--views", type=int, default=8)
     parser.add_argument("--frames", type=int, default=8)
     parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=10, help="HOPG steps per capture (0 = the cpu profile's 150)")
+    parser.add_argument("--steps", type=int, default=10, help="HOPG steps per capture (0: the cpu profile)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--success-only", action="store_true", help="report success rate and failures only")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--keep", type=Path, help="move the last batch's data root here instead of deleting it "
                         "(e.g. the pseudo-label ablation in benchmarks/retrain.py reuses its HOPG runs)")
+    parser.add_argument("--report", type=Path, help="only print the gate report (ICP vs HOPG object error, "
+                        "GT-free vs ground-truth verdicts) of the batch in this data root, and append it")
     parser.add_argument("--resume", type=Path, help="finish a batch in this existing data root (a kept or "
                         "interrupted one): finished stages are skipped, HOPG jobs resume from their checkpoints; "
                         "one worker count only, and its wall time covers this call alone")
     args = parser.parse_args()
+    if args.report is not None:
+        text = gate_report(args.report)
+        print(text)
+        append_results(f"Factory batch: the gate's verdicts and HOPG against ICP ({args.report.name})", text)
+        return
     if args.quick:
         args.captures, args.steps = 2, 3
     if args.resume is not None and len(args.workers) != 1:
@@ -133,7 +196,7 @@ def main() -> None:
         rows.append([str(workers), f"{wall:.0f}", f"{compute:.0f}", f"{60 * len(ids) / wall:.2f}",
                      f"{summary['succeeded']}/{len(ids)}"])
         print(f"{workers} worker(s): {wall:.0f} s wall, {compute:.0f} s stage compute", file=sys.stderr)
-    steps = f"{args.steps} HOPG steps" if args.steps else "the cpu profile (150 HOPG steps)"
+    steps = f"{args.steps} HOPG steps" if args.steps else "the cpu profile"
     size = f"{args.captures} captures ({args.views} views x {args.frames} frames at {args.size} px), {steps}"
     body = []
     if not args.success_only:
@@ -169,6 +232,7 @@ def main() -> None:
         body.append("\nStage compute per capture (median s): " + ", ".join(
             f"{stage} {median(v):.0f}" for stage, v in stage_totals.items())
             + f"; batch wall {last['measured_wall_s']:.0f} s.")
+    body.append("\n" + gate_report(args.resume or base / f"home-{args.workers[-1]}w"))
     text = "\n".join(body)
     print(f"\n{size}\n{text}")
     if not args.quick:

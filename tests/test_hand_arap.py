@@ -186,3 +186,17 @@ def test_volume_kept_is_one_under_rigid_motion_and_s_cubed_under_uniform_scale()
     assert kept.shape == (3,)
     assert float(kept[0]) == pytest.approx(1.0, abs=1e-12)
     assert kept[1:].tolist() == pytest.approx([0.9 ** 3, 1.1 ** 3], rel=1e-12)
+
+
+def test_best_rotations_equal_the_svd_answer_on_random_and_nearly_rigid_tets():
+    from models.hand.arap import _svd_rotations
+
+    g = torch.Generator().manual_seed(5)
+    S = torch.randn(500, 3, 3, generator=g, dtype=torch.float64)  # about half with det < 0 (SVD path)
+    stretch = torch.eye(3, dtype=torch.float64) + 0.05 * torch.randn(500, 3, 3, generator=g, dtype=torch.float64)
+    R0 = torch.linalg.qr(torch.randn(500, 3, 3, generator=g, dtype=torch.float64)).Q
+    R0 = R0 * torch.sign(torch.linalg.det(R0))[:, None, None]
+    near = R0 @ stretch  # a rotated, slightly stretched tet: the Newton path
+    for batch in (S, near, near.float()):
+        torch.testing.assert_close(best_rotations(batch), _svd_rotations(batch.double()).to(batch.dtype),
+                                   atol=1e-9 if batch.dtype == torch.float64 else 1e-6, rtol=0)

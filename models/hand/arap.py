@@ -75,17 +75,62 @@ def tet_edge_vectors(vertices: Tensor, tets: Tensor) -> Tensor:
     return corners[..., e[:, 1], :] - corners[..., e[:, 0], :]
 
 
-def best_rotations(cross_covariance: Tensor) -> Tensor:
-    """Rotations R (det +1) maximising tr(R^T S) for S = sum deformed ⊗ rest. [..., 3, 3] -> [..., 3, 3].
-
-    Reflection correction: when U V^T would be a reflection, the column of U of the
-    smallest singular value is flipped, which gives the closest proper rotation.
-    """
+def _svd_rotations(cross_covariance: Tensor) -> Tensor:
+    """:func:`best_rotations` by SVD, with the reflection correction."""
     U, _, Vh = torch.linalg.svd(cross_covariance)
     d = torch.sign(torch.linalg.det(U @ Vh))
     d = torch.where(d == 0, torch.ones_like(d), d)
     U = torch.cat([U[..., :2], U[..., 2:] * d[..., None, None]], dim=-1)
     return U @ Vh
+
+
+#: Newton iterations of the polar decomposition (scaled: quadratic from the first; a tet
+#: deformed to a condition number of 1e4 is orthogonal to 1e-12 after 9).
+POLAR_ITERATIONS = 10
+
+# Cofactor C_ij = X[A] X[B] - X[C] X[D] of a row-major 3 x 3 matrix's 9 entries, entry by entry.
+_COF = torch.tensor([[4, 8, 5, 7], [5, 6, 3, 8], [3, 7, 4, 6],
+                     [2, 7, 1, 8], [0, 8, 2, 6], [1, 6, 0, 7],
+                     [1, 5, 2, 4], [2, 3, 0, 5], [0, 4, 1, 3]]).T.contiguous()
+
+
+def _cofactor(X: Tensor) -> tuple[Tensor, Tensor]:
+    """Cofactor matrix (det X) X^-T and det X of 3 x 3 matrices given entry-major, [9, B] -> [9, B], [B]:
+    every product runs over one long row (on [B, 3, 3] the same work is ~10x slower on a CPU)."""
+    a, b, c, d = _COF.to(X.device)
+    cof = X[a] * X[b] - X[c] * X[d]
+    return cof, (X[:3] * cof[:3]).sum(0)
+
+
+def best_rotations(cross_covariance: Tensor) -> Tensor:
+    """Rotations R (det +1) maximising tr(R^T S) for S = sum deformed ⊗ rest. [..., 3, 3] -> [..., 3, 3].
+
+    Where det S > 0 the answer is S's orthogonal polar factor U V^T, found by the scaled Newton
+    iteration X <- (g X + (g X)^-T) / 2, g = |det X|^(-1/3) (Higham), in float64 on the entries
+    as rows: ~10x faster than a batched SVD on the CPU, where the SVD was 5 % of a HOPG step.
+    Elsewhere (a reflected or flat tet) and wherever the iteration has not converged: the SVD,
+    whose reflection correction flips the column of U of the smallest singular value (the
+    closest proper rotation).
+    """
+    shape = cross_covariance.shape
+    S = cross_covariance.double().reshape(-1, 9).T.contiguous()  # [9, B]
+    _, det = _cofactor(S)
+    scale = (S * S).sum(0).sqrt().clamp_min(1e-300)
+    good = det > 1e-9 * scale ** 3
+    X = torch.where(good, S / scale, torch.eye(3, dtype=S.dtype, device=S.device).reshape(9, 1))
+    for _ in range(POLAR_ITERATIONS):
+        cof, det = _cofactor(X)
+        g = det.abs().clamp_min(1e-300) ** (-1.0 / 3.0)
+        X, previous = 0.5 * (g * X + cof / (g * det)), X
+        if float((X - previous).abs().max()) < 1e-13:  # converged (nearly rigid tets: 3-4 iterations)
+            break
+    R = X.T.reshape(shape)
+    err = (R.transpose(-1, -2) @ R - torch.eye(3, dtype=R.dtype, device=R.device)).abs().flatten(-2).amax(-1)
+    redo = ~good.reshape(shape[:-2]) | ~(err < 1e-10)
+    if bool(redo.any()):
+        R = R.clone()
+        R[redo] = _svd_rotations(cross_covariance.double()[redo])
+    return R.to(cross_covariance.dtype)
 
 
 def tet_arap_energy(deformed: Tensor, rest: Tensor, tets: Tensor) -> Tensor:
