@@ -165,7 +165,8 @@ JOB_TARGETS = {"heldout_psnr_db": ">= 30", "hand_mpvpe_mm_after": "<= 4 and < be
 
 
 def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
-             only: str | None = None, seed: int = 5, obj: str = "random") -> tuple[list[list[str]], str]:
+             only: str | None = None, seed: int = 5, obj: str = "random",
+             steps: int | None = None) -> tuple[list[list[str]], str]:
     """Run the cpu-profile job (and its ablations) on a synthetic capture with two hands
     (seed 5's object is a torus; ``obj`` picks another)."""
     from storage.asset_store import AssetStore
@@ -178,6 +179,8 @@ def job_rows(root: Path, ablations: bool, quick: bool, skip_main: bool = False,
     views, frames, size = (9, 6, 48) if quick else (21, 30, 128)
     write_synthetic_capture(captures, SynthConfig(views=views, frames=frames, size=size, hands=2, seed=seed, object=obj), "job")
     profile = replace(PROFILES["cpu"], steps=4) if quick else PROFILES["cpu"]
+    if steps is not None and not quick:  # a shorter (or longer) schedule of the same shape
+        profile = profile.with_steps(steps)
     cases = [] if skip_main else [("HOPG job, cpu profile", {})]
     if ablations:
         cases += [("ablation: no offline collision phase", {"collisions": False}),
@@ -306,6 +309,8 @@ def main() -> None:
     ap.add_argument("--only", help="with --parts job: only the cases whose label contains this text, "
                     "e.g. 'surface ARAP' or 'cpu profile'")
     ap.add_argument("--job-seed", type=int, default=5, help="seed of the job's synthetic capture (5: a torus)")
+    ap.add_argument("--job-steps", type=int, help="the job's cpu profile over this many steps (HopgProfile.with_steps: "
+                    "warm-up and levels keep their share)")
     ap.add_argument("--job-object", default="random", help="the job capture's object (random: the seed's choice)")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--size", type=int, default=128)
@@ -395,7 +400,7 @@ def main() -> None:
                                table + "\n\n" + note)
         if "job" in parts:
             job, note = job_rows(Path(tmp) / "job", args.ablations, args.quick, args.only_ablations, args.only,
-                                 args.job_seed, args.job_object)
+                                 args.job_seed, args.job_object, args.job_steps)
             header = ["case", "wall", "time per step", "held-out PSNR (dB)", "object rot / trans err (deg / mm), surface displacement (mm)",
                       "object rot about / off its symmetry axis (deg)",
                       "hand MPVPE before -> after (mm)", "max penetration (mm)", "surface accuracy median (mm)",
