@@ -337,7 +337,7 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
     clock.mark("pose_choice")
     if choice is not None:
         log.info("hopg %s: %s", capture.capture_id, choice.summary())
-    metrics, renders = evaluate_fit(fit, inputs, capture, held_out, train)
+    metrics, renders = evaluate_fit(fit, inputs, capture, held_out, train, choice.renders if choice else None)
     if choice is not None:
         metrics.update(choice.metrics())
     clock.mark("evaluation")
@@ -390,9 +390,11 @@ def _t(a, device) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: list[int],
-                 train: list[int]) -> tuple[dict[str, float], np.ndarray]:
+                 train: list[int], heldout_images: torch.Tensor | None = None) -> tuple[dict[str, float], np.ndarray]:
     """Held-out PSNR/SSIM, penetration, jitter and (with gt/) pose, hand and albedo errors.
 
+    ``heldout_images``: the fit's clamped display renders of the held-out views [F, Vh, H, W, 3]
+    where the caller has them (the pose choice renders them), else rendered here.
     Returns (metrics, held-out renders [F, Vh, H, W, 3] uint8)."""
     metrics: dict[str, float] = {}
     F, dev = fit.n_frames, fit.device
@@ -400,12 +402,15 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
     if held_out:
         preds, targets = [], []
         for f in range(F):
-            r = render_frame(fit.obj, fit.background, f, fit.w2c[held_out], fit.K[held_out], fit.width, fit.height,
-                             fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f),
-                             antialias=fit.config.antialias, sun=fit.sun)
-            preds.append(r.image.clamp(0, 1))
+            if heldout_images is None:
+                image = render_frame(fit.obj, fit.background, f, fit.w2c[held_out], fit.K[held_out], fit.width,
+                                     fit.height, fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f),
+                                     antialias=fit.config.antialias, sun=fit.sun).image.clamp(0, 1)
+            else:
+                image = heldout_images[f]
+            preds.append(image)
             targets.append(fit.target[f, held_out])
-            renders[f] = (r.image.clamp(0, 1) * 255 + 0.5).byte().cpu().numpy()
+            renders[f] = (image * 255 + 0.5).byte().cpu().numpy()
         pred, target = torch.cat(preds), torch.cat(targets)
         metrics["heldout_psnr_db"] = psnr(pred, target)
         metrics["heldout_ssim"] = float(ssim(pred, target))

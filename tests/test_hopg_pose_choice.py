@@ -48,3 +48,9 @@ def test_each_frame_keeps_the_pose_closer_to_the_truth_judged_by_held_out_views_
     m = choice.metrics()
     assert m["object_frames_kept_from_input"] == 2
     assert m["object_pose_heldout_mse_final"] < min(m["object_pose_heldout_mse_refined"], m["object_pose_heldout_mse_input"])
+    # The renders it hands on to the job's evaluation are those of the poses it kept.
+    from models.hopg.pose_choice import heldout_renders
+
+    again, mse = heldout_renders(fit, list(HELD_OUT))
+    torch.testing.assert_close(choice.renders, again)
+    np.testing.assert_allclose(mse, np.minimum(choice.refined_mse, choice.input_mse), rtol=1e-6)

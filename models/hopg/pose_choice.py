@@ -27,11 +27,14 @@ class PoseChoice:
         kept_input: Frames whose input pose was kept. [K] int
         refined_mse: Held-out mean squared error per frame with the refined poses. [F]
         input_mse: The same with the input poses. [F]
+        renders: The held-out display renders of the poses kept, clamped to [0, 1] (what the job's
+            evaluation would render again). [F, V, H, W, 3]
     """
 
     kept_input: np.ndarray
     refined_mse: np.ndarray
     input_mse: np.ndarray
+    renders: torch.Tensor | None = None
 
     def metrics(self) -> dict[str, float]:
         """The job's metrics: how many frames kept their input pose, and the held-out error of the
@@ -51,16 +54,19 @@ class PoseChoice:
 
 
 @torch.no_grad()
-def heldout_mse(fit, views: list[int]) -> np.ndarray:
-    """Mean squared error per frame of the fitted scene's display renders in ``views`` against the
-    captured images. [F] (``fit``: a :class:`~models.hopg.fit.SceneFit`)"""
+def heldout_renders(fit, views: list[int]) -> tuple[torch.Tensor, np.ndarray]:
+    """The fitted scene's display renders in ``views``, clamped to [0, 1], [F, V, H, W, 3], and
+    their mean squared error per frame against the captured images, [F] (``fit``: a
+    :class:`~models.hopg.fit.SceneFit`)."""
     errors = np.zeros(fit.n_frames)
+    images = []
     for f in range(fit.n_frames):
         r = render_frame(fit.obj, fit.background, f, fit.w2c[views], fit.K[views], fit.width, fit.height,
                          fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f),
                          antialias=fit.config.antialias, sun=fit.sun)
-        errors[f] = float(((r.image.clamp(0, 1) - fit.target[f, views]) ** 2).mean())
-    return errors
+        images.append(r.image.clamp(0, 1))
+        errors[f] = float(((images[-1] - fit.target[f, views]) ** 2).mean())
+    return torch.stack(images), errors
 
 
 @torch.no_grad()
@@ -70,15 +76,16 @@ def keep_better_object_poses(fit, views: list[int]) -> PoseChoice:
     if not views:
         raise ValueError("keep_better_object_poses needs held-out views to judge the poses by")
     obj = fit.obj
-    refined = heldout_mse(fit, views)
+    refined_images, refined = heldout_renders(fit, views)
     rotation, translation = obj.pose_rotation.detach().clone(), obj.pose_translation.detach().clone()
     obj.pose_rotation.zero_()
     obj.pose_translation.zero_()
-    initial = heldout_mse(fit, views)
+    initial_images, initial = heldout_renders(fit, views)
     keep = torch.as_tensor(refined <= initial, device=rotation.device)
     obj.pose_rotation.copy_(torch.where(keep[:, None], rotation, torch.zeros_like(rotation)))
     obj.pose_translation.copy_(torch.where(keep[:, None], translation, torch.zeros_like(translation)))
-    return PoseChoice(np.nonzero(~keep.cpu().numpy())[0], refined, initial)
+    renders = torch.where(keep.to(refined_images.device)[:, None, None, None, None], refined_images, initial_images)
+    return PoseChoice(np.nonzero(~keep.cpu().numpy())[0], refined, initial, renders)
 
 
-__all__ = ["PoseChoice", "heldout_mse", "keep_better_object_poses"]
+__all__ = ["PoseChoice", "heldout_renders", "keep_better_object_poses"]
