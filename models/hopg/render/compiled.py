@@ -108,9 +108,10 @@ if numba is not None:
 
     @njit(parallel=True, cache=True)
     def _forward(lin, prm, rho_cut, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
-                 out):
+                 out, pair_alpha, pair_z, pair_ndotr):
         nf = feats.shape[1]
         n_tiles = tiles_x * tiles_y
+        npix = ts * ts
         a_m, b_m = far / (far - near), far * near / (far - near)
         for t in prange(out.shape[0]):
             k_n = counts[t]
@@ -137,6 +138,10 @@ if numba is not None:
                     w = alpha * trans
                     w_buf[k] = w
                     z_buf[k] = z
+                    q = (o + k) * npix + p
+                    pair_alpha[q] = alpha
+                    pair_z[q] = z
+                    pair_ndotr[q] = ndotr
                     if alpha > 0.0:
                         if trans > 0.5:
                             last = k + 1
@@ -149,6 +154,9 @@ if numba is not None:
                             for j in range(k + 1, k_n):
                                 w_buf[j] = 0.0
                                 z_buf[j] = 1.0
+                                q = (o + j) * npix + p
+                                pair_alpha[q] = 0.0
+                                pair_z[q] = 1.0
                             break
                 median = z_buf[last - 1] if last > 0 else 0.0
                 centre = a_m - b_m / max(median, near)
@@ -170,9 +178,10 @@ if numba is not None:
 
     @njit(parallel=True, cache=True)
     def _backward(lin, prm, rho_cut, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
-                  grad, g_lin, g_prm, g_feats):
+                  pair_alpha, pair_z, pair_ndotr, grad, g_lin, g_prm, g_feats):
         nf = feats.shape[1]
         n_tiles = tiles_x * tiles_y
+        npix = ts * ts
         a_m, b_m = far / (far - near), far * near / (far - near)
         for t in prange(grad.shape[0]):
             k_n = counts[t]
@@ -191,12 +200,13 @@ if numba is not None:
                 sm = _steep_min(kinv, view, x, y)
                 trans = 1.0
                 last = 0
-                for k in range(k_n):
-                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, rho_cut, splat_ids[o + k], x, y, sm, near)
+                for k in range(k_n):  # the forward's pairs, as it stored them (zero past its stop)
+                    q = (o + k) * npix + p
+                    alpha = pair_alpha[q]
                     a_buf[k] = alpha
                     t_buf[k] = trans
-                    z_buf[k] = z
-                    n_buf[k] = ndotr
+                    z_buf[k] = pair_z[q]
+                    n_buf[k] = pair_ndotr[q]
                     if alpha > 0.0:
                         if trans > 0.5:
                             last = k + 1
@@ -289,13 +299,18 @@ class _CompiledRaster(torch.autograd.Function):
                 kinv: Tensor, near: float, far: float) -> Tensor:
         n_rows = bins.counts.shape[0]
         out = np.zeros((n_rows, tile_size * tile_size, feats.shape[1] + RAW_EXTRA), dtype=_np(lin).dtype)
+        # Every (entry, pixel) pair's alpha, depth and |n.r| as the forward walk found them, so the
+        # backward does not walk every list a second time (float64: the backward's own precision).
+        n_pairs = bins.splat_ids.shape[0] * tile_size * tile_size
+        pairs = (np.zeros(n_pairs), np.ones(n_pairs), np.zeros(n_pairs))
         prm_np = _np(prm)
         # rho beyond which opacity * exp(-rho / 2) < ALPHA_MIN for sure (1e-4 of margin)
         rho_cut = 2.0 * np.log(np.maximum(prm_np[:, 3].astype(np.float64), 1e-30) / ALPHA_MIN) + 1e-4
         args = (_np(lin), prm_np, rho_cut, _np(feats), _np(bins.splat_ids), _np(bins.offsets), _np(bins.counts),
                 bins.tiles_x, bins.tiles_y, tile_size, width, height, _np(kinv).astype(np.float64), float(near), float(far))
-        _with_threads(_forward, *args, out)
+        _with_threads(_forward, *args, out, *pairs)
         ctx.args = args
+        ctx.pairs = pairs
         ctx.splat_ids = bins.splat_ids
         ctx.shapes = (lin.shape, prm.shape, feats.shape)
         return torch.from_numpy(out).to(lin.device)
@@ -309,7 +324,7 @@ class _CompiledRaster(torch.autograd.Function):
         g_lin = np.zeros((m, 3, 6), dt)
         g_prm = np.zeros((m, 4), dt)
         g_feats = np.zeros((m, ctx.args[3].shape[1]), dt)
-        _with_threads(_backward, *ctx.args, _np(grad).astype(dt, copy=False), g_lin, g_prm, g_feats)
+        _with_threads(_backward, *ctx.args, *ctx.pairs, _np(grad).astype(dt, copy=False), g_lin, g_prm, g_feats)
         ids = ctx.splat_ids
         out = []
         for g, shape in zip((g_lin, g_prm, g_feats), ctx.shapes):
