@@ -6,13 +6,17 @@ step (RESULTS.md, HOPG step profile). Here projection, features and binning are 
 backend's own torch code (``tile.project_splats``, ``tile._pack_params``, ``tile.bin_splats``),
 so their gradients stay autograd's, and only the per-pixel loop is compiled:
 
-* forward: per (view, tile), in parallel, per pixel front to back over the tile's depth-sorted
-  list: the ray-splat alpha and depth (``geometry.surfel_alpha``'s rule) and the raw sums of
-  ``composite.composite`` (features, opacity, depth, |n.r|, median depth, distortion);
-* backward: the same walk again per pixel, then back to front with the closed form of
-  ``composite._FusedComposite.backward`` and the chain rule through ``surfel_alpha``, into one
-  gradient row per (tile, splat) entry (no two tiles write the same row), summed per splat in
-  torch.
+* forward: per (view, tile), in parallel, front to back over the tile's depth-sorted list, each
+  entry over the tile's pixels: the ray-splat alpha and depth (``geometry.surfel_alpha``'s rule)
+  and the raw sums of ``composite.composite`` (features, opacity, depth, |n.r|, median depth,
+  distortion); every (entry, pixel) pair's alpha, depth and |n.r| is kept for the backward;
+* backward: the forward's walk again from those pairs, then back to front entry by entry with
+  the closed form of ``composite._FusedComposite.backward`` and the chain rule through
+  ``surfel_alpha``, each entry's gradient summed over the tile's pixels and written once into
+  its own row (no two tiles write the same row), summed per splat in torch.
+
+Entry-major rather than pixel-major: an entry's parameters are read once per tile and its
+gradient stays in registers (forward 1.3x, backward 1.2x faster than pixel by pixel on one core).
 
 The tile backend stays the readable reference; ``tests/test_render_compiled.py`` checks this one
 against it and the dense reference in every map and gradient.
@@ -106,9 +110,23 @@ if numba is not None:
         c = kinv[view, 2, 0] * x + kinv[view, 2, 1] * y + kinv[view, 2, 2]
         return GRAZING_COS * math.sqrt(a * a + b * b + c * c)
 
+    @njit(inline="always")
+    def _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv, xs, ys, sms, inside):
+        """Pixel coordinates of tile row t, whether each lies in the image, and its grazing limit."""
+        view = t // n_tiles
+        for p in range(ts * ts):
+            x, y = _pixel_xy(t, p, n_tiles, tiles_x, ts)
+            xs[p] = x
+            ys[p] = y
+            inside[p] = x < width and y < height
+            if inside[p]:
+                sms[p] = _steep_min(kinv, view, x, y)
+
     @njit(parallel=True, cache=True)
     def _forward(lin, prm, rho_cut, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
                  out, pair_alpha, pair_z, pair_ndotr):
+        """Entry by entry of a tile's depth-sorted list, each over the tile's pixels (the entry's
+        parameters stay in cache; a pixel leaves once its transmittance is below T_STOP)."""
         nf = feats.shape[1]
         n_tiles = tiles_x * tiles_y
         npix = ts * ts
@@ -118,67 +136,73 @@ if numba is not None:
             if k_n == 0:
                 continue
             o = offsets[t]
-            view = t // n_tiles
-            w_buf = np.empty(k_n)
-            z_buf = np.empty(k_n)
-            acc = np.empty(nf)
-            for p in range(ts * ts):
-                x, y = _pixel_xy(t, p, n_tiles, tiles_x, ts)
-                if x >= width or y >= height:
+            xs = np.empty(npix)
+            ys = np.empty(npix)
+            sms = np.empty(npix)
+            inside = np.empty(npix, np.bool_)
+            _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv, xs, ys, sms, inside)
+            alive = inside.copy()
+            n_alive = int(inside.sum())
+            trans = np.ones(npix)
+            acc = np.zeros((npix, nf))
+            depth_sum = np.zeros(npix)
+            ndotr_sum = np.zeros(npix)
+            last = np.zeros(npix, np.int64)
+            w_buf = np.zeros((k_n, npix))
+            z_buf = np.ones((k_n, npix))
+            for k in range(k_n):
+                if n_alive == 0:
+                    break  # what lies behind adds at most T_STOP times its value
+                r = splat_ids[o + k]
+                q0 = (o + k) * npix
+                for p in range(npix):
+                    if not alive[p]:
+                        continue
+                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, rho_cut, r, xs[p], ys[p], sms[p], near)
+                    pair_ndotr[q0 + p] = ndotr
+                    if alpha == 0.0:
+                        continue
+                    w = alpha * trans[p]
+                    w_buf[k, p] = w
+                    z_buf[k, p] = z
+                    pair_alpha[q0 + p] = alpha
+                    pair_z[q0 + p] = z
+                    if trans[p] > 0.5:
+                        last[p] = k + 1
+                    for c in range(nf):
+                        acc[p, c] += w * feats[r, c]
+                    depth_sum[p] += w * z
+                    ndotr_sum[p] += w * ndotr
+                    trans[p] *= 1.0 - alpha
+                    if trans[p] < T_STOP:
+                        alive[p] = False
+                        n_alive -= 1
+            for p in range(npix):
+                if not inside[p]:
                     continue  # tiles overhang the image; those pixels are cropped
-                sm = _steep_min(kinv, view, x, y)
-                acc[:] = 0.0
-                trans = 1.0
-                last = 0
-                depth_sum = 0.0
-                ndotr_sum = 0.0
-                for k in range(k_n):
-                    r = splat_ids[o + k]
-                    alpha, z, ndotr, _, _, _, _, _, _, _, _, _ = _pair(lin, prm, rho_cut, r, x, y, sm, near)
-                    w = alpha * trans
-                    w_buf[k] = w
-                    z_buf[k] = z
-                    q = (o + k) * npix + p
-                    pair_alpha[q] = alpha
-                    pair_z[q] = z
-                    pair_ndotr[q] = ndotr
-                    if alpha > 0.0:
-                        if trans > 0.5:
-                            last = k + 1
-                        for c in range(nf):
-                            acc[c] += w * feats[r, c]
-                        depth_sum += w * z
-                        ndotr_sum += w * ndotr
-                        trans *= 1.0 - alpha
-                        if trans < T_STOP:
-                            for j in range(k + 1, k_n):
-                                w_buf[j] = 0.0
-                                z_buf[j] = 1.0
-                                q = (o + j) * npix + p
-                                pair_alpha[q] = 0.0
-                                pair_z[q] = 1.0
-                            break
-                median = z_buf[last - 1] if last > 0 else 0.0
+                median = z_buf[last[p] - 1, p] if last[p] > 0 else 0.0
                 centre = a_m - b_m / max(median, near)
                 wsum = 0.0
                 m1 = 0.0
                 m2 = 0.0
                 for k in range(k_n):
-                    m = (a_m - b_m / z_buf[k]) - centre
-                    wsum += w_buf[k]
-                    m1 += w_buf[k] * m
-                    m2 += w_buf[k] * m * m
+                    m = (a_m - b_m / z_buf[k, p]) - centre
+                    wsum += w_buf[k, p]
+                    m1 += w_buf[k, p] * m
+                    m2 += w_buf[k, p] * m * m
                 for c in range(nf):
-                    out[t, p, c] = acc[c]
-                out[t, p, nf] = 1.0 - trans
-                out[t, p, nf + 1] = depth_sum
-                out[t, p, nf + 2] = ndotr_sum
+                    out[t, p, c] = acc[p, c]
+                out[t, p, nf] = 1.0 - trans[p]
+                out[t, p, nf + 1] = depth_sum[p]
+                out[t, p, nf + 2] = ndotr_sum[p]
                 out[t, p, nf + 3] = median
                 out[t, p, nf + 4] = max(wsum * m2 - m1 * m1, 0.0)
 
     @njit(parallel=True, cache=True)
     def _backward(lin, prm, rho_cut, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
                   pair_alpha, pair_z, pair_ndotr, grad, g_lin, g_prm, g_feats):
+        """The forward's walk again from its stored pairs, then entry by entry back to front, each
+        entry's gradient summed over the tile's pixels in registers and written once."""
         nf = feats.shape[1]
         n_tiles = tiles_x * tiles_y
         npix = ts * ts
@@ -188,75 +212,84 @@ if numba is not None:
             if k_n == 0:
                 continue
             o = offsets[t]
-            view = t // n_tiles
-            a_buf = np.empty(k_n)
-            t_buf = np.empty(k_n)
-            z_buf = np.empty(k_n)
-            n_buf = np.empty(k_n)
-            for p in range(ts * ts):
-                x, y = _pixel_xy(t, p, n_tiles, tiles_x, ts)
-                if x >= width or y >= height:
-                    continue
-                sm = _steep_min(kinv, view, x, y)
-                trans = 1.0
-                last = 0
-                for k in range(k_n):  # the forward's pairs, as it stored them (zero past its stop)
-                    q = (o + k) * npix + p
-                    alpha = pair_alpha[q]
-                    a_buf[k] = alpha
-                    t_buf[k] = trans
-                    z_buf[k] = pair_z[q]
-                    n_buf[k] = pair_ndotr[q]
+            xs = np.empty(npix)
+            ys = np.empty(npix)
+            sms = np.empty(npix)
+            inside = np.empty(npix, np.bool_)
+            _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv, xs, ys, sms, inside)
+            alive = inside.copy()
+            a_buf = np.zeros((k_n, npix))
+            t_buf = np.zeros((k_n, npix))
+            z_buf = np.ones((k_n, npix))
+            trans = np.ones(npix)
+            last = np.zeros(npix, np.int64)
+            for k in range(k_n):
+                q0 = (o + k) * npix
+                for p in range(npix):
+                    if not alive[p]:
+                        continue
+                    alpha = pair_alpha[q0 + p]
+                    a_buf[k, p] = alpha
+                    t_buf[k, p] = trans[p]
+                    z_buf[k, p] = pair_z[q0 + p]
                     if alpha > 0.0:
-                        if trans > 0.5:
-                            last = k + 1
-                        trans *= 1.0 - alpha
-                        if trans < T_STOP:
-                            for j in range(k + 1, k_n):
-                                a_buf[j] = 0.0
-                                t_buf[j] = 0.0
-                                z_buf[j] = 1.0
-                            break
-                t_final = trans
-                median = z_buf[last - 1] if last > 0 else 0.0
-                centre = a_m - b_m / max(median, near)
-                wsum = 0.0
-                m1 = 0.0
-                m2 = 0.0
-                for k in range(k_n):
-                    w = a_buf[k] * t_buf[k]
-                    m = (a_m - b_m / z_buf[k]) - centre
-                    wsum += w
-                    m1 += w * m
-                    m2 += w * m * m
-                g_op = grad[t, p, nf]
-                g_depth = grad[t, p, nf + 1]
-                g_nd = grad[t, p, nf + 2]
-                g_med = grad[t, p, nf + 3]
-                g_dist = grad[t, p, nf + 4]
-                behind = 0.0
-                for k in range(k_n - 1, -1, -1):
-                    alpha = a_buf[k]
+                        if trans[p] > 0.5:
+                            last[p] = k + 1
+                        trans[p] *= 1.0 - alpha
+                        if trans[p] < T_STOP:
+                            alive[p] = False
+            centre = np.zeros(npix)
+            wsum = np.zeros(npix)
+            m1 = np.zeros(npix)
+            m2 = np.zeros(npix)
+            for p in range(npix):
+                if inside[p]:
+                    median = z_buf[last[p] - 1, p] if last[p] > 0 else 0.0
+                    centre[p] = a_m - b_m / max(median, near)
+            for k in range(k_n):
+                for p in range(npix):
+                    if inside[p]:
+                        w = a_buf[k, p] * t_buf[k, p]
+                        m = (a_m - b_m / z_buf[k, p]) - centre[p]
+                        wsum[p] += w
+                        m1[p] += w * m
+                        m2[p] += w * m * m
+            behind = np.zeros(npix)
+            g_f = np.empty(nf)
+            g_l = np.empty((3, 6))
+            g_p = np.empty(4)
+            for k in range(k_n - 1, -1, -1):
+                r = splat_ids[o + k]
+                e = o + k
+                q0 = e * npix
+                g_f[:] = 0.0
+                g_l[:] = 0.0
+                g_p[:] = 0.0
+                for p in range(npix):
+                    alpha = a_buf[k, p]
                     if alpha == 0.0:
                         continue  # w = 0: no output depends on this pair
-                    r = splat_ids[o + k]
-                    e = o + k
-                    w = alpha * t_buf[k]
-                    z = z_buf[k]
-                    m = (a_m - b_m / z) - centre
-                    c_k = g_depth * z + g_nd * n_buf[k] + g_dist * (m * (m * wsum - 2.0 * m1) + m2)
+                    x = xs[p]
+                    y = ys[p]
+                    w = alpha * t_buf[k, p]
+                    z = z_buf[k, p]
+                    m = (a_m - b_m / z) - centre[p]
+                    g_depth = grad[t, p, nf + 1]
+                    g_nd = grad[t, p, nf + 2]
+                    g_dist = grad[t, p, nf + 4]
+                    c_k = g_depth * z + g_nd * pair_ndotr[q0 + p] + g_dist * (m * (m * wsum[p] - 2.0 * m1[p]) + m2[p])
                     for c in range(nf):
                         c_k += grad[t, p, c] * feats[r, c]
-                        g_feats[e, c] += w * grad[t, p, c]
-                    g_alpha = c_k * t_buf[k] - (behind - g_op * t_final) / (1.0 - alpha)
-                    behind += w * c_k
-                    g_z = w * (g_depth + 2.0 * b_m * g_dist * (wsum * m - m1) / (z * z))
-                    if k == last - 1:
-                        g_z += g_med
+                        g_f[c] += w * grad[t, p, c]
+                    g_alpha = c_k * t_buf[k, p] - (behind[p] - grad[t, p, nf] * trans[p]) / (1.0 - alpha)
+                    behind[p] += w * c_k
+                    g_z = w * (g_depth + 2.0 * b_m * g_dist * (wsum[p] * m - m1[p]) / (z * z))
+                    if k == last[p] - 1:
+                        g_z += grad[t, p, nf + 3]
                     g_s_abs = w * g_nd
-                    _, _, _, use3d, gauss, u, v, ph_z, s, dx, dy, clamped = _pair(lin, prm, rho_cut, r, x, y, sm, near)
+                    _, _, _, use3d, gauss, u, v, ph_z, s, dx, dy, clamped = _pair(lin, prm, rho_cut, r, x, y, sms[p], near)
                     g_raw = 0.0 if clamped else g_alpha
-                    g_prm[e, 3] += g_raw * gauss
+                    g_p[3] += g_raw * gauss
                     g_rho = -0.5 * g_raw * prm[r, 3] * gauss
                     g_out0 = 0.0
                     g_out1 = 0.0
@@ -264,27 +297,34 @@ if numba is not None:
                     g_out4 = 0.0
                     g_out5 = 0.0
                     if use3d:
-                        g_prm[e, 0] += g_z * u
-                        g_prm[e, 1] += g_z * v
-                        g_prm[e, 2] += g_z
+                        g_p[0] += g_z * u
+                        g_p[1] += g_z * v
+                        g_p[2] += g_z
                         g_u = 2.0 * u * g_rho + prm[r, 0] * g_z
                         g_v = 2.0 * v * g_rho + prm[r, 1] * g_z
                         g_out0 = g_u / ph_z
                         g_out1 = g_v / ph_z
                         g_out2 = -(g_u * u + g_v * v) / ph_z
                     else:
-                        g_prm[e, 2] += g_z
+                        g_p[2] += g_z
                         g_out4 = 2.0 * dx * g_rho
                         g_out5 = 2.0 * dy * g_rho
                     g_out3 = g_s_abs if s > 0.0 else (-g_s_abs if s < 0.0 else 0.0)
                     for i in range(3):
                         q = x if i == 0 else (y if i == 1 else 1.0)
-                        g_lin[e, i, 0] += q * g_out0
-                        g_lin[e, i, 1] += q * g_out1
-                        g_lin[e, i, 2] += q * g_out2
-                        g_lin[e, i, 3] += q * g_out3
-                        g_lin[e, i, 4] += q * g_out4
-                        g_lin[e, i, 5] += q * g_out5
+                        g_l[i, 0] += q * g_out0
+                        g_l[i, 1] += q * g_out1
+                        g_l[i, 2] += q * g_out2
+                        g_l[i, 3] += q * g_out3
+                        g_l[i, 4] += q * g_out4
+                        g_l[i, 5] += q * g_out5
+                for c in range(nf):
+                    g_feats[e, c] = g_f[c]
+                for i in range(3):
+                    for j in range(6):
+                        g_lin[e, i, j] = g_l[i, j]
+                for j in range(4):
+                    g_prm[e, j] = g_p[j]
 
 
 def _np(t: Tensor) -> np.ndarray:
