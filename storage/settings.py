@@ -47,8 +47,10 @@ class QualityThresholds(BaseModel):
         20.0, description="Held-out-view PSNR of the HOPG renders vs the captured images. A good cpu run "
         "gives 26 dB, the baseline colour model 22.5 dB; a misaligned or diverged fit drops below 20 dB.")
     min_mask_iou: float = Field(
-        0.7, description="IoU of HOPG's rendered foreground vs HOST's masks (when the job records "
-        "hopg.mask_iou): below 0.7 the fit and the segmentation disagree on where the object and hands are.")
+        0.7, description="IoU of the exported object mesh's silhouette, posed by HOPG, with HOST's object "
+        "masks over every view and frame, outside the fitted hands (recomputed by the gate from the run's "
+        "host/, hopg/ and export/; skipped without host/): below 0.7 the fit and the segmentation disagree "
+        "on where the object is.")
     max_penetration_mm: float = Field(
         2.0, description="Deepest hand vertex inside the object. The offline collision phase leaves "
         "< 1 mm (0.49 on the cpu run); without it the cpu run reaches 13 mm.")

@@ -8,7 +8,7 @@ one) and checks, in this order, so the first failure is the most basic one:
 2. finiteness: no NaN/inf in the key arrays (poses, hand parameters and vertices, mesh vertices,
    Gaussian fields); the failing array is named;
 3. self-consistency, usable on real captures: held-out-view PSNR (recomputed here from the stored
-   renders and the captured images), rendered-vs-HOST mask IoU (when the job records it), hand-object
+   renders and the captured images), the object mesh's silhouette vs HOST's masks (IoU, with host/), hand-object
    penetration, temporal jitter of object poses and hands (recomputed from the arrays), ICP fitness
    and rejected frames (with ``track/``), a non-empty object mesh;
 4. accuracy against ``gt/`` (synthetic captures only): object rotation/translation error, hand MPVPE,
@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation
 from storage.asset_store import AssetRun
 from storage.capture_store import Capture
 from storage.settings import QualityThresholds
-from tasks.tracking_types import EXPORT_STAGE, FLAG_REJECTED, TRACK_STAGE
+from tasks.tracking_types import EXPORT_STAGE, FLAG_REJECTED, HOST_STAGE, TRACK_STAGE
 
 log = logging.getLogger(__name__)
 
@@ -151,6 +151,68 @@ def job_metric(hopg: zarr.Group, run: AssetRun, name: str) -> float | None:
     if value is None:
         value = run.attrs.get("metrics", {}).get(f"hopg.{name}")
     return None if value is None else float(value)
+
+
+def pixel_rays(K: np.ndarray, dist: np.ndarray, world_to_cam: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The world-frame ray of every pixel centre of one camera: origin [3] and unit directions
+    [h * w, 3] (row-major), through the lens distortion."""
+    w, h = size
+    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1).reshape(-1, 1, 2)
+    xy = cv2.undistortPoints(grid, K, dist).reshape(-1, 2)
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ world_to_cam[:3, :3]  # R^T d, as rows
+    R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
+    return -R.T @ t, rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def covered(scene, origin: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Which rays from ``origin`` meet the open3d RaycastingScene's triangles. [len(directions)] bool"""
+    import open3d as o3d
+
+    rays = np.concatenate([np.broadcast_to(origin, directions.shape), directions], 1).astype(np.float32)
+    return scene.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
+
+
+def _scene(vertices: np.ndarray, faces: np.ndarray):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    return scene
+
+
+def object_mask_iou(hopg: zarr.Group, export: zarr.Group, host: zarr.Group) -> float | None:
+    """IoU of the exported object mesh's silhouette, posed by HOPG's object poses, with HOST's object
+    masks (probability > 0.5), in every view and frame, outside the fitted hands' silhouettes (HOST's
+    object mask stops where a hand is in front; the mesh's does not). Silhouettes are ray cast per
+    pixel centre (open3d), the rays taken into the object's canonical frame so its scene is built
+    once. Needs no ground truth, only the run's arrays: a misplaced object or a mesh that is not
+    the object's shape shows as a low IoU. None without a mesh."""
+    vertices = np.asarray(export["object_mesh/vertices"][:], np.float64)
+    faces = np.asarray(export["object_mesh/faces"][:], np.int64)
+    if len(vertices) == 0 or len(faces) == 0:
+        return None
+    poses = np.asarray(hopg["object_to_world"][:], np.float64)
+    probs = host["object_mask_prob"]
+    K, dist, w2c = (np.asarray(host[k][:], np.float64) for k in ("K", "dist", "world_to_cam"))
+    n_frames, n_views, h, w = probs.shape
+    rays = [pixel_rays(K[v], dist[v], w2c[v], (w, h)) for v in range(n_views)]
+    obj = _scene(vertices, faces)
+    hands = [(np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
+              np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
+    inter = union = 0
+    for f in range(min(n_frames, len(poses))):
+        R, t = poses[f, :3, :3], poses[f, :3, 3]
+        shown = [(v[f], fc) for v, fc, present in hands if present[f]]
+        hand_scene = _scene(np.concatenate([v for v, _ in shown]),
+                            np.concatenate([fc + sum(len(p) for p, _ in shown[:i]) for i, (_, fc) in enumerate(shown)])) \
+            if shown else None
+        masks = np.asarray(probs[f]).reshape(n_views, -1) > 0.5
+        for v, (origin, directions) in enumerate(rays):
+            silhouette = covered(obj, R.T @ (origin - t), directions @ R)  # canonical frame: R^T (x - t)
+            keep = ~covered(hand_scene, origin, directions) if hand_scene is not None else np.ones_like(silhouette)
+            inter += int((silhouette & masks[v] & keep).sum())
+            union += int(((silhouette | masks[v]) & keep).sum())
+    return inter / union if union else None
 
 
 def hand_sides(group: zarr.Group, key: str = "hands") -> list[str]:
@@ -290,11 +352,11 @@ def self_checks(run: AssetRun, capture: Capture, hopg: zarr.Group, export: zarr.
         skipped["heldout_psnr_db"] = "the HOPG job held out no views"
     else:
         checks.append(limit("heldout_psnr_db", "held-out PSNR", psnr, t.min_heldout_psnr_db, ">=", " dB"))
-    iou = job_metric(hopg, run, "mask_iou")
+    iou = object_mask_iou(hopg, export, run.read_stage(HOST_STAGE)) if run.has_stage(HOST_STAGE) else None
     if iou is None:
-        skipped["mask_iou"] = "the HOPG job recorded no hopg.mask_iou"
+        skipped["mask_iou"] = "no host/ masks or no object mesh in the run"
     else:
-        checks.append(limit("mask_iou", "rendered vs HOST mask IoU", iou, t.min_mask_iou, ">="))
+        checks.append(limit("mask_iou", "object silhouette vs HOST mask IoU", iou, t.min_mask_iou, ">="))
     penetration = job_metric(hopg, run, "max_penetration_mm")
     if penetration is None:
         skipped["max_penetration_mm"] = "no hands or no closed object mesh in the HOPG job"

@@ -139,7 +139,6 @@ def _shaky_hand() -> np.ndarray:
 
 FAILURES = [  # (case, make_run kwargs, failing check, message pattern)
     ("psnr", {"render_noise": 60.0}, "heldout_psnr_db", r"held-out PSNR 1\d\.\d dB < 20\.0 dB"),
-    ("mask", {"metrics": {**GOOD_METRICS, "mask_iou": 0.4}}, "mask_iou", r"rendered vs HOST mask IoU 0\.40 < 0\.70"),
     ("penetration", {"metrics": {**GOOD_METRICS, "max_penetration_mm": 13.4}}, "max_penetration_mm",
      r"max hand-object penetration 13\.4 mm > 2\.00 mm"),
     ("object_jitter", {"poses": _jumpy_poses()}, "object_jitter_mm", r"object translation jitter \d\d\.\d mm > 15\.0 mm"),
@@ -267,3 +266,39 @@ def test_quality_stage_commits_the_report_and_the_outcome(captures) -> None:
     assert bad.attrs["metrics"]["quality.max_penetration_mm"] == 9.0
     assert bad.attrs["metrics"]["quality.success"] == 0.0
     assert attrs["thresholds"]["max_penetration_mm"] == 2.0
+
+
+def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: float = 0.04) -> None:
+    """A host/ stage whose object masks are the analytic silhouettes of a ball of ``radius`` at
+    ``poses`` (the runs' object mesh is an icosphere of 4 cm): a pixel is inside when its ray passes
+    within the radius of the centre."""
+    from tasks.quality import pixel_rays
+
+    cams = capture.cameras
+    K, dist, w2c = (np.asarray(getattr(cams, k), np.float64) for k in ("K", "dist", "world_to_cam"))
+    masks = np.zeros((F, len(K), capture.height, capture.width), np.float32)
+    for v in range(len(K)):
+        origin, d = pixel_rays(K[v], dist[v], w2c[v], (capture.width, capture.height))
+        for f in range(F):
+            to_centre = poses[f, :3, 3] - origin
+            miss = np.linalg.norm(to_centre - (d @ to_centre)[:, None] * d, axis=1)
+            masks[f, v] = (miss < radius).reshape(capture.height, capture.width)
+    with run.write_stage("host", config_hash="x1") as g:
+        for name, value in (("K", K), ("dist", dist), ("world_to_cam", w2c), ("object_mask_prob", masks)):
+            g.create_array(name, data=value)
+
+
+def test_the_object_silhouette_must_agree_with_host_masks(captures) -> None:
+    root, gt, real = captures
+    for capture in (gt, real):  # a GT-free check: the same on a capture without gt/
+        good = make_run(root, capture)
+        _add_host_masks(good, capture, smooth_poses())
+        report = assess_run(good, capture, QualityThresholds())
+        assert report.metrics["quality.mask_iou"] > 0.95 and "mask_iou" not in failing(report)
+        moved = smooth_poses()
+        moved[:, 0, 3] += 0.03  # the object 3 cm off where HOST sees it (radius 4 cm)
+        bad = make_run(root, capture, poses=moved)
+        _add_host_masks(bad, capture, smooth_poses())
+        report = assess_run(bad, capture, QualityThresholds())
+        assert report.metrics["quality.mask_iou"] < 0.6
+        assert re.search(r"object silhouette vs HOST mask IoU 0\.\d+ < 0\.70", failing(report)["mask_iou"])
