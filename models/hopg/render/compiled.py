@@ -111,16 +111,22 @@ if numba is not None:
         return GRAZING_COS * math.sqrt(a * a + b * b + c * c)
 
     @njit(inline="always")
-    def _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv, xs, ys, sms, inside):
-        """Pixel coordinates of tile row t, whether each lies in the image, and its grazing limit."""
+    def _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv):
+        """Pixel coordinates (xs, ys) of tile row t, its grazing limit and whether it lies in the image."""
+        npix = ts * ts
+        xs = np.empty(npix)
+        ys = np.empty(npix)
+        sms = np.empty(npix)
+        inside = np.empty(npix, np.bool_)
         view = t // n_tiles
-        for p in range(ts * ts):
+        for p in range(npix):
             x, y = _pixel_xy(t, p, n_tiles, tiles_x, ts)
             xs[p] = x
             ys[p] = y
             inside[p] = x < width and y < height
             if inside[p]:
                 sms[p] = _steep_min(kinv, view, x, y)
+        return xs, ys, sms, inside
 
     @njit(parallel=True, cache=True)
     def _forward(lin, prm, rho_cut, feats, splat_ids, offsets, counts, tiles_x, tiles_y, ts, width, height, kinv, near, far,
@@ -136,11 +142,7 @@ if numba is not None:
             if k_n == 0:
                 continue
             o = offsets[t]
-            xs = np.empty(npix)
-            ys = np.empty(npix)
-            sms = np.empty(npix)
-            inside = np.empty(npix, np.bool_)
-            _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv, xs, ys, sms, inside)
+            xs, ys, sms, inside = _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv)
             alive = inside.copy()
             n_alive = int(inside.sum())
             trans = np.ones(npix)
@@ -212,11 +214,7 @@ if numba is not None:
             if k_n == 0:
                 continue
             o = offsets[t]
-            xs = np.empty(npix)
-            ys = np.empty(npix)
-            sms = np.empty(npix)
-            inside = np.empty(npix, np.bool_)
-            _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv, xs, ys, sms, inside)
+            xs, ys, sms, inside = _tile_pixels(t, n_tiles, tiles_x, ts, width, height, kinv)
             alive = inside.copy()
             a_buf = np.zeros((k_n, npix))
             t_buf = np.zeros((k_n, npix))
