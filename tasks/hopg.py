@@ -333,6 +333,7 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
         fit.save(ckpt)
     clock.mark("collisions")
     # Never worse than the input: per frame, the object pose with the lower held-out error stays.
+    refined_poses = fit.obj.poses().detach().double().cpu().numpy()  # what the fit proposed, kept for the record
     choice = keep_better_object_poses(fit, held_out) if held_out else None
     clock.mark("pose_choice")
     if choice is not None:
@@ -350,6 +351,7 @@ def _fit_and_commit(capture: Capture, run: AssetRun, inputs: HopgInputs, prof: H
                     "pruned_splats": fit.pruned})
     with run.write_stage(HOPG_STAGE, config_hash=config_hash) as group:
         write_hopg_group(group, fit, inputs, renders, held_out, metrics)
+        group.create_array("object_to_world_refined", data=refined_poses)
         group.attrs.update({"profile": asdict(prof), "seed": seed, "appearance": appearance, "arap": arap,
                             "collisions_enabled": collisions, "source": inputs.source, "notes": inputs.notes,
                             "lpips": fit.lpips_report, "resumed_from_step": resumed_from, "train_views": train,

@@ -104,8 +104,13 @@ def test_job_ends_no_worse_on_held_out_views_than_its_input_object_poses(stores,
     kept = job["object_frames_kept_from_input"]
     assert kept in range(7)
     run = stores[1].open_run("cap", job["run_id"])
-    choice = run.read_stage(HOPG_STAGE).attrs["object_pose_choice"]
+    hopg = run.read_stage(HOPG_STAGE)
+    choice = hopg.attrs["object_pose_choice"]
     assert ("all 6 frames" in choice) if kept == 0 else (f"{int(kept)} of 6 frames" in choice)
+    # Each frame ends at the fit's own pose or at its input pose, and the record keeps both.
+    final, refined, initial = (hopg[k][:] for k in ("object_to_world", "object_to_world_refined", "object_to_world_initial"))
+    at_input = np.all(np.isclose(final, initial, atol=1e-6), axis=(1, 2))
+    assert at_input.sum() == kept and np.allclose(final[~at_input], refined[~at_input], atol=1e-6)
 
 
 def test_job_resumes_exactly_from_its_checkpoint(stores, cache, job) -> None:
