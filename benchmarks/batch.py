@@ -116,6 +116,9 @@ def gate_report(home: Path) -> str:
             rows.append([cid, "no run", "", "", "", "", "", ""])
             continue
         run = assets.open_run(*runs[-1], mode="r")
+        if run.stage_states.get(HOPG_STAGE) not in ("succeeded", "failed") and not run.attrs.get("failure_reason"):
+            rows.append([cid, f"not finished (hopg: {run.stage_states.get(HOPG_STAGE, 'never run')})", "", "", "", "", "", ""])
+            continue  # an interrupted batch: judged once it is resumed
         report = assess_run(run, captures.open(cid))
         free = [c for c in report.checks if c.kind == "self" and not c.passed]
         truth = [c for c in report.checks if c.kind == "gt" and not c.passed]
@@ -131,11 +134,13 @@ def gate_report(home: Path) -> str:
             no_worse += ok
             cells = [f"{rb:.2f} -> {ra:.2f}", f"{tb:.2f} -> {ta:.2f}", "yes" if ok else "**no**"]
         kept = m.get("object_frames_kept_from_input")
-        rows.append([cid, *cells, "" if kept is None else f"{kept:.0f}",
+        iou = report.metrics.get("quality.mask_iou")
+        rows.append([cid, *cells, "" if kept is None else f"{kept:.0f}", "" if iou is None else f"{iou:.2f}",
                      "pass" if free_ok else f"fail: {free[0].message}", "pass" if truth_ok else
                      f"fail: {truth[0].message}" if truth else "fail: no ground-truth checks"])
     table = markdown_table(["capture", "object rot after ICP -> after HOPG (deg)", "trans (mm)", "no worse",
-                            "frames kept from ICP (held-out error)", "GT-free gate", "ground-truth limits"], rows)
+                            "frames kept from ICP (held-out error)", "object silhouette vs HOST mask IoU",
+                            "GT-free gate", "ground-truth limits"], rows)
     n = sum(verdicts.values())
     agree = verdicts[(True, True)] + verdicts[(False, False)]
     two_by_two = markdown_table(["", "ground-truth limits pass", "ground-truth limits fail"],
