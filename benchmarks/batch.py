@@ -96,6 +96,8 @@ def metric_medians(results: list[dict]) -> list[list[str]]:
 
 #: "No worse" allows this much (float rounding of a 300-step fit; a real regression is larger).
 NO_WORSE_DEG, NO_WORSE_MM = 0.05, 0.05
+#: The same for the surface displacement (ADD, mm): the mean distance the object's surface is off.
+NO_WORSE_ADD_MM = 0.05
 
 
 def gate_report(home: Path) -> str:
@@ -109,15 +111,15 @@ def gate_report(home: Path) -> str:
     from tasks.quality import HOPG_STAGE, assess_run
 
     captures, assets = CaptureStore(home / "captures"), AssetStore(home / "assets")
-    rows, verdicts, no_worse, compared = [], Counter(), 0, 0
+    rows, verdicts, no_worse, no_worse_add, compared = [], Counter(), 0, 0, 0
     for cid in sorted(c for c in captures.list() if c.startswith("bench-")):
         runs = assets.list_runs(cid)
         if not runs:
-            rows.append([cid, "no run", "", "", "", "", "", ""])
+            rows.append([cid, "no run"] + [""] * 8)
             continue
         run = assets.open_run(*runs[-1], mode="r")
         if run.stage_states.get(HOPG_STAGE) not in ("succeeded", "failed") and not run.attrs.get("failure_reason"):
-            rows.append([cid, f"not finished (hopg: {run.stage_states.get(HOPG_STAGE, 'never run')})", "", "", "", "", "", ""])
+            rows.append([cid, f"not finished (hopg: {run.stage_states.get(HOPG_STAGE, 'never run')})"] + [""] * 8)
             continue  # an interrupted batch: judged once it is resumed
         report = assess_run(run, captures.open(cid))
         free = [c for c in report.checks if c.kind == "self" and not c.passed]
@@ -125,20 +127,25 @@ def gate_report(home: Path) -> str:
         free_ok, truth_ok = not free, not truth and any(c.kind == "gt" for c in report.checks)
         verdicts[(free_ok, truth_ok)] += 1
         m = run.read_stage(HOPG_STAGE).attrs.get("metrics", {}) if run.has_stage(HOPG_STAGE) else {}
-        cells = ["", "", ""]
+        cells = ["", "", "", "", ""]
         if "object_rotation_err_deg_before" in m:
             rb, ra = m["object_rotation_err_deg_before"], m["object_rotation_err_deg_after"]
             tb, ta = m["object_translation_err_mm_before"], m["object_translation_err_mm_after"]
+            db, da = m["object_surface_displacement_mm_before"], m["object_surface_displacement_mm_after"]
             ok = ra <= rb + NO_WORSE_DEG and ta <= tb + NO_WORSE_MM
+            ok_add = da <= db + NO_WORSE_ADD_MM
             compared += 1
             no_worse += ok
-            cells = [f"{rb:.2f} -> {ra:.2f}", f"{tb:.2f} -> {ta:.2f}", "yes" if ok else "**no**"]
+            no_worse_add += ok_add
+            cells = [f"{rb:.2f} -> {ra:.2f}", f"{tb:.2f} -> {ta:.2f}", "yes" if ok else "**no**",
+                     f"{db:.2f} -> {da:.2f}", "yes" if ok_add else "**no**"]
         kept = m.get("object_frames_kept_from_input")
         iou = report.metrics.get("quality.mask_iou")
         rows.append([cid, *cells, "" if kept is None else f"{kept:.0f}", "" if iou is None else f"{iou:.2f}",
                      "pass" if free_ok else f"fail: {free[0].message}", "pass" if truth_ok else
                      f"fail: {truth[0].message}" if truth else "fail: no ground-truth checks"])
-    table = markdown_table(["capture", "object rot after ICP -> after HOPG (deg)", "trans (mm)", "no worse",
+    table = markdown_table(["capture", "object rot after ICP -> after HOPG (deg)", "trans (mm)", "no worse (rot and trans)",
+                            "surface displacement, ADD (mm)", "no worse (ADD)",
                             "frames kept from ICP (held-out error)", "object silhouette vs HOST mask IoU",
                             "GT-free gate", "ground-truth limits"], rows)
     n = sum(verdicts.values())
@@ -147,8 +154,10 @@ def gate_report(home: Path) -> str:
                                 [["GT-free gate passes", str(verdicts[(True, True)]), str(verdicts[(True, False)])],
                                  ["GT-free gate fails", str(verdicts[(False, True)]), str(verdicts[(False, False)])]])
     lines = [table, "",
-             f"HOPG no worse than ICP (rotation within {NO_WORSE_DEG} deg and translation within {NO_WORSE_MM} mm of "
-             f"its input): {no_worse}/{compared}" + (f" = {no_worse / compared:.0%} (aim >= 90 %)" if compared else ""),
+             f"HOPG no worse than ICP by the object's surface (ADD within {NO_WORSE_ADD_MM} mm of its input's): "
+             f"{no_worse_add}/{compared}" + (f" = {no_worse_add / compared:.0%} (aim >= 90 %)" if compared else "")
+             + f"; by rotation (within {NO_WORSE_DEG} deg) and translation (within {NO_WORSE_MM} mm) apart: "
+             f"{no_worse}/{compared}" + (f" = {no_worse / compared:.0%}" if compared else "") + ".",
              "", two_by_two, "",
              f"Verdicts agree on {agree}/{n}" + (f" = {agree / n:.0%} (aim >= 95 %)" if n else "")
              + f"; captures failing the ground-truth limits that pass the GT-free gate: {verdicts[(True, False)]} (aim 0)."]
