@@ -9,7 +9,12 @@ from models.hopg.render import render, resolve_backend
 from models.hopg.render.compiled import numba_available
 from models.hopg.render.scenes import random_scene
 
-pytestmark = pytest.mark.skipif(not numba_available(), reason="numba is not installed")
+
+def test_numba_is_installed_as_the_project_requires() -> None:
+    """numba is a declared dependency: the compiled backend is the CPU default, so its absence is a
+    broken install, not a reason to skip these tests."""
+    assert numba_available()
+
 
 MAPS = ("color", "alpha", "depth", "median_depth", "pgsr_depth", "normals", "distortion", "label_alpha")
 
