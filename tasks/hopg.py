@@ -37,7 +37,7 @@ from models.hopg.fit import STATE_VERSION as FIT_STATE_VERSION, FitConfig, Scene
 from models.hopg.hands import ARAP_KINDS, ArapKind, HandField, shown_triples
 from models.hopg.losses import LossWeights, psnr, ssim
 from models.hopg.ply import save_object_field
-from models.hopg.pose_choice import keep_better_object_poses
+from models.hopg.pose_choice import heldout_renders, keep_better_object_poses
 from models.hopg.scene import render_frame, render_reflectance
 from models.host.data import evenly_spaced_views
 from storage.asset_store import AssetRun, AssetStore
@@ -402,18 +402,9 @@ def evaluate_fit(fit: SceneFit, inputs: HopgInputs, capture: Capture, held_out: 
     F, dev = fit.n_frames, fit.device
     renders = np.zeros((F, len(held_out), fit.height, fit.width, 3), np.uint8)
     if held_out:
-        preds, targets = [], []
-        for f in range(F):
-            if heldout_images is None:
-                image = render_frame(fit.obj, fit.background, f, fit.w2c[held_out], fit.K[held_out], fit.width,
-                                     fit.height, fit.config.backend, hands=fit.hands, hand_sides=fit.sides_in(f),
-                                     antialias=fit.config.antialias, sun=fit.sun).image.clamp(0, 1)
-            else:
-                image = heldout_images[f]
-            preds.append(image)
-            targets.append(fit.target[f, held_out])
-            renders[f] = (image * 255 + 0.5).byte().cpu().numpy()
-        pred, target = torch.cat(preds), torch.cat(targets)
+        images = heldout_renders(fit, held_out)[0] if heldout_images is None else heldout_images
+        renders[:] = (images * 255 + 0.5).byte().cpu().numpy()
+        pred, target = images.flatten(0, 1), fit.target[:, held_out].flatten(0, 1)
         metrics["heldout_psnr_db"] = psnr(pred, target)
         metrics["heldout_ssim"] = float(ssim(pred, target))
         if capture.has_ground_truth and capture.height == fit.height:  # where the held-out error lies

@@ -36,6 +36,7 @@ import zarr
 from scipy.spatial.transform import Rotation
 
 from storage.asset_store import AssetRun
+from storage.cameras import pixel_rays
 from storage.capture_store import Capture
 from storage.settings import QualityThresholds
 from tasks.tracking_types import EXPORT_STAGE, FLAG_REJECTED, HOST_STAGE, TRACK_STAGE
@@ -153,14 +154,12 @@ def job_metric(hopg: zarr.Group, run: AssetRun, name: str) -> float | None:
     return None if value is None else float(value)
 
 
-def pixel_rays(K: np.ndarray, dist: np.ndarray, world_to_cam: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """The world-frame ray of every pixel centre of one camera: origin [3] and unit directions
-    [h * w, 3] (row-major), through the lens distortion."""
-    w, h = size
-    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)), -1).reshape(-1, 1, 2)
-    xy = cv2.undistortPoints(grid, K, dist).reshape(-1, 2)
-    rays = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ world_to_cam[:3, :3]  # R^T d, as rows
+def world_pixel_rays(K: np.ndarray, dist: np.ndarray, world_to_cam: np.ndarray,
+                     size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The world-frame rays of one camera's pixel centres (``storage.cameras.pixel_rays``, through
+    the lens distortion): origin [3] and unit directions [h * w, 3], row-major."""
     R, t = world_to_cam[:3, :3], world_to_cam[:3, 3]
+    rays = pixel_rays(K, dist, *size) @ R  # R^T d, as rows
     return -R.T @ t, rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
 
@@ -172,11 +171,13 @@ def covered(scene, origin: np.ndarray, directions: np.ndarray) -> np.ndarray:
     return scene.test_occlusions(o3d.core.Tensor(rays)).numpy().astype(bool)
 
 
-def _scene(vertices: np.ndarray, faces: np.ndarray):
+def _scene(*meshes: tuple[np.ndarray, np.ndarray]):
+    """An open3d RaycastingScene of the given (vertices, faces) meshes."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    for vertices, faces in meshes:
+        scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
     return scene
 
 
@@ -195,17 +196,15 @@ def object_mask_iou(hopg: zarr.Group, export: zarr.Group, host: zarr.Group) -> f
     probs = host["object_mask_prob"]
     K, dist, w2c = (np.asarray(host[k][:], np.float64) for k in ("K", "dist", "world_to_cam"))
     n_frames, n_views, h, w = probs.shape
-    rays = [pixel_rays(K[v], dist[v], w2c[v], (w, h)) for v in range(n_views)]
-    obj = _scene(vertices, faces)
+    rays = [world_pixel_rays(K[v], dist[v], w2c[v], (w, h)) for v in range(n_views)]
+    obj = _scene((vertices, faces))
     hands = [(np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
               np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
     inter = union = 0
     for f in range(min(n_frames, len(poses))):
         R, t = poses[f, :3, :3], poses[f, :3, 3]
         shown = [(v[f], fc) for v, fc, present in hands if present[f]]
-        hand_scene = _scene(np.concatenate([v for v, _ in shown]),
-                            np.concatenate([fc + sum(len(p) for p, _ in shown[:i]) for i, (_, fc) in enumerate(shown)])) \
-            if shown else None
+        hand_scene = _scene(*shown) if shown else None
         masks = np.asarray(probs[f]).reshape(n_views, -1) > 0.5
         for v, (origin, directions) in enumerate(rays):
             silhouette = covered(obj, R.T @ (origin - t), directions @ R)  # canonical frame: R^T (x - t)

@@ -272,13 +272,13 @@ def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: 
     """A host/ stage whose object masks are the analytic silhouettes of a ball of ``radius`` at
     ``poses`` (the runs' object mesh is an icosphere of 4 cm): a pixel is inside when its ray passes
     within the radius of the centre."""
-    from tasks.quality import pixel_rays
+    from tasks.quality import world_pixel_rays
 
     cams = capture.cameras
     K, dist, w2c = (np.asarray(getattr(cams, k), np.float64) for k in ("K", "dist", "world_to_cam"))
     masks = np.zeros((F, len(K), capture.height, capture.width), np.float32)
     for v in range(len(K)):
-        origin, d = pixel_rays(K[v], dist[v], w2c[v], (capture.width, capture.height))
+        origin, d = world_pixel_rays(K[v], dist[v], w2c[v], (capture.width, capture.height))
         for f in range(F):
             to_centre = poses[f, :3, 3] - origin
             miss = np.linalg.norm(to_centre - (d @ to_centre)[:, None] * d, axis=1)

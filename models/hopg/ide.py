@@ -24,7 +24,7 @@ def ide_dim(levels: int) -> int:
     return sum(2 * l + 1 for l in ide_bands(levels))
 
 
-def ide_attenuation(l: int, roughness: Tensor) -> Tensor:
+def ide_attenuation(l: int | Tensor, roughness: Tensor) -> Tensor:
     """A_l = exp(-l(l+1)/2 * rho) per roughness value rho (= 1/kappa). [...]"""
     return torch.exp(-0.5 * l * (l + 1) * roughness)
 
@@ -42,5 +42,5 @@ def integrated_directional_encoding(directions: Tensor, roughness: Tensor, level
     """
     bands = ide_bands(levels)
     basis = sh_band_basis(directions, tuple(bands))
-    l = torch.tensor([l for l in bands for _ in range(2 * l + 1)], dtype=basis.dtype, device=basis.device)
-    return torch.exp(-0.5 * l * (l + 1) * roughness[..., None]) * basis  # ide_attenuation, every band at once
+    degree = torch.tensor([l for l in bands for _ in range(2 * l + 1)], dtype=basis.dtype, device=basis.device)
+    return ide_attenuation(degree, roughness[..., None]) * basis  # every band at once

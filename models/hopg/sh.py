@@ -244,7 +244,7 @@ def sh_rotation_matrices(rotations: Tensor, degree: int) -> list[Tensor]:
             mats.append(d.reshape(*rotations.shape[:-2], 2 * l + 1, 2 * l + 1))
         else:
             mats.append(_band_rotation_by_samples(rotations, l))
-    return mats[: degree + 1]
+    return mats
 
 
 def rotate_sh(coeffs: Tensor, rotations: Tensor) -> Tensor:
