@@ -181,13 +181,26 @@ def _scene(*meshes: tuple[np.ndarray, np.ndarray]):
     return scene
 
 
+def host_hand_pixels(host: zarr.Group, f: int) -> np.ndarray | None:
+    """[V, h*w] bool: pixels of frame f that HOST calls a hand (left + right probability > 0.5);
+    None when host/ has no class maps."""
+    if "seg_prob" not in host:
+        return None
+    seg = np.asarray(host["seg_prob"][f, :, 1:3], np.float32)  # [V, 2, h, w]
+    return (seg.sum(axis=1) > 0.5).reshape(seg.shape[0], -1)
+
+
 def object_mask_iou(hopg: zarr.Group, export: zarr.Group, host: zarr.Group) -> float | None:
     """IoU of the exported object mesh's silhouette, posed by HOPG's object poses, with HOST's object
-    masks (probability > 0.5), in every view and frame, outside the fitted hands' silhouettes (HOST's
-    object mask stops where a hand is in front; the mesh's does not). Silhouettes are ray cast per
-    pixel centre (open3d), the rays taken into the object's canonical frame so its scene is built
-    once. Needs no ground truth, only the run's arrays: a misplaced object or a mesh that is not
-    the object's shape shows as a low IoU. None without a mesh."""
+    masks (probability > 0.5), in every view and frame, outside the hands: HOST's object mask stops
+    where a hand is in front, the mesh's silhouette does not. A pixel is left out where HOST calls it
+    hand (``seg_prob``: left + right > 0.5): the pixels its object mask gave to a hand. Only a host/
+    without class maps falls back to the fitted hands' silhouettes, which are a poorer stand-in: on
+    the journey capture, whose fitted hands are ~9 cm off, the GT mesh at GT poses scored 0.62
+    against the GT masks with the fitted hands left out and 0.88 with HOST's hand pixels, and
+    leaving out both lost the pixels the misplaced hands cover. Silhouettes are ray cast per pixel centre (open3d), the rays taken into the object's
+    canonical frame so its scene is built once. Needs no ground truth, only the run's arrays: a
+    misplaced object or a mesh that is not the object's shape shows as a low IoU. None without a mesh."""
     vertices = np.asarray(export["object_mesh/vertices"][:], np.float64)
     faces = np.asarray(export["object_mesh/faces"][:], np.int64)
     if len(vertices) == 0 or len(faces) == 0:
@@ -198,17 +211,21 @@ def object_mask_iou(hopg: zarr.Group, export: zarr.Group, host: zarr.Group) -> f
     n_frames, n_views, h, w = probs.shape
     rays = [world_pixel_rays(K[v], dist[v], w2c[v], (w, h)) for v in range(n_views)]
     obj = _scene((vertices, faces))
-    hands = [(np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
-              np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
+    hands = [] if "seg_prob" in host else [
+        (np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
+         np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
     inter = union = 0
     for f in range(min(n_frames, len(poses))):
         R, t = poses[f, :3, :3], poses[f, :3, 3]
-        shown = [(v[f], fc) for v, fc, present in hands if present[f]]
-        hand_scene = _scene(*shown) if shown else None
         masks = np.asarray(probs[f]).reshape(n_views, -1) > 0.5
+        left_out = host_hand_pixels(host, f)
+        shown = [(v[f], fc) for v, fc, present in hands if present[f]]
+        if left_out is None and shown:
+            hand_scene = _scene(*shown)
+            left_out = np.stack([covered(hand_scene, origin, directions) for origin, directions in rays])
         for v, (origin, directions) in enumerate(rays):
             silhouette = covered(obj, R.T @ (origin - t), directions @ R)  # canonical frame: R^T (x - t)
-            keep = ~covered(hand_scene, origin, directions) if hand_scene is not None else np.ones_like(silhouette)
+            keep = ~left_out[v] if left_out is not None else np.ones_like(silhouette)
             inter += int((silhouette & masks[v] & keep).sum())
             union += int(((silhouette | masks[v]) & keep).sum())
     return inter / union if union else None

@@ -268,10 +268,13 @@ def test_quality_stage_commits_the_report_and_the_outcome(captures) -> None:
     assert attrs["thresholds"]["max_penetration_mm"] == 2.0
 
 
-def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: float = 0.04) -> None:
+def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: float = 0.04,
+                    hand_in_front: bool = False, class_maps: bool = True) -> None:
     """A host/ stage whose object masks are the analytic silhouettes of a ball of ``radius`` at
     ``poses`` (the runs' object mesh is an icosphere of 4 cm): a pixel is inside when its ray passes
-    within the radius of the centre."""
+    within the radius of the centre. hand_in_front: HOST sees a hand over the upper half of every
+    silhouette (class maps say right hand there, and the object mask stops). class_maps: write
+    seg_prob (without it the gate leaves out the fitted hands' pixels instead)."""
     from tasks.quality import world_pixel_rays
 
     cams = capture.cameras
@@ -283,8 +286,18 @@ def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: 
             to_centre = poses[f, :3, 3] - origin
             miss = np.linalg.norm(to_centre - (d @ to_centre)[:, None] * d, axis=1)
             masks[f, v] = (miss < radius).reshape(capture.height, capture.width)
+    seg = np.stack([1 - masks, np.zeros_like(masks), np.zeros_like(masks), masks], axis=2)  # bg, left, right, object
+    if hand_in_front:
+        rows = np.arange(capture.height)[:, None]
+        for f, v in np.ndindex(F, len(K)):
+            ys = np.flatnonzero(masks[f, v].any(axis=1))
+            if len(ys):
+                hand = (masks[f, v] > 0) & (rows < np.median(ys))
+                masks[f, v][hand] = 0
+                seg[f, v, :, hand] = [0, 0, 1, 0]
     with run.write_stage("host", config_hash="x1") as g:
-        for name, value in (("K", K), ("dist", dist), ("world_to_cam", w2c), ("object_mask_prob", masks)):
+        arrays = {"K": K, "dist": dist, "world_to_cam": w2c, "object_mask_prob": masks}
+        for name, value in (arrays | {"seg_prob": seg.astype(np.float16)} if class_maps else arrays).items():
             g.create_array(name, data=value)
 
 
@@ -298,7 +311,11 @@ def test_the_object_silhouette_must_agree_with_host_masks(captures) -> None:
         moved = smooth_poses()
         moved[:, 0, 3] += 0.03  # the object 3 cm off where HOST sees it (radius 4 cm)
         bad = make_run(root, capture, poses=moved)
-        _add_host_masks(bad, capture, smooth_poses())
+        _add_host_masks(bad, capture, smooth_poses(), class_maps=capture is gt)  # both ways of leaving hands out
         report = assess_run(bad, capture, QualityThresholds())
         assert report.metrics["quality.mask_iou"] < 0.6
         assert re.search(r"object silhouette vs HOST mask IoU 0\.\d+ < 0\.70", failing(report)["mask_iou"])
+        hidden = make_run(root, capture)  # HOST sees a hand over half the object: those pixels say nothing
+        _add_host_masks(hidden, capture, smooth_poses(), hand_in_front=True)
+        report = assess_run(hidden, capture, QualityThresholds())
+        assert report.metrics["quality.mask_iou"] > 0.95 and "mask_iou" not in failing(report)
