@@ -6,7 +6,8 @@ capture it came from holds the truth (same cameras, same frames). This module re
 committed (``track/``, ``hopg/``, ``export/``) and measures it against that truth, the way the HOPG
 job measures a synthetic capture from the inside: object rotation / translation per frame (median,
 in tracking's canonical frame: R_0 = I), Surface Accuracy (median distance of the predicted object
-and hand surfaces to the true ones, per frame) and hand MPVPE.
+and hand surfaces to the true ones, per frame), the object mesh's completeness (the other way: the
+share of the true object surface near the predicted one) and hand MPVPE.
 
 Translation is scored in the same gauge as rotation: a template-free track's canonical origin is
 where its fused points put it (re-anchored to HOST's translations), not where the synthetic mesh
@@ -25,7 +26,7 @@ import trimesh
 from models.hopg.evaluate import pose_errors
 from storage.asset_store import AssetRun
 from storage.capture_store import Capture
-from tasks.gt_predictions import align_to_first_frame
+from tasks.gt_predictions import align_to_first_frame, surface_accuracy_m
 from tasks.hopg import _hand_vertices, surface_distances
 
 
@@ -97,7 +98,25 @@ def score_run(run: AssetRun, capture: Capture, truth: Capture, frame_stride: int
             object_d, all_d = surface_distances(obj, poses, pred, truth, frame_stride, samples)
             out["object_surface_accuracy_mm_median"] = float(1000 * np.median(object_d))
             out["surface_accuracy_mm_median"] = float(1000 * np.median(all_d))
+            out["object_completeness_5mm"] = object_completeness(obj, poses, truth, frame_stride, samples)
     return out
 
 
-__all__ = ["score_run", "JourneyScoreError"]
+def object_completeness(obj: trimesh.Trimesh, poses: np.ndarray, truth: Capture, frame_stride: int = 2,
+                        samples: int = 2000, within_m: float = 0.005) -> float:
+    """Share of the true object surface (its mesh at the true poses, sampled every ``frame_stride``-th
+    frame) that lies within ``within_m`` of the predicted mesh at ``poses``. Surface Accuracy measures
+    from the prediction only, so a fragment of the object scores as well as the whole; this measures
+    from the truth (a mesh that covers a third of the object scores ~0.3)."""
+    gt = truth.group["gt"]
+    gt_poses = np.asarray(gt["object_to_world"][:], np.float64)
+    true = trimesh.Trimesh(np.asarray(gt["object_mesh/vertices"][:]), np.asarray(gt["object_mesh/faces"][:]),
+                           process=False)
+    near = []
+    for f in range(0, min(len(poses), len(gt_poses)), frame_stride):
+        points = trimesh.sample.sample_surface(true, samples, seed=f)[0] @ gt_poses[f, :3, :3].T + gt_poses[f, :3, 3]
+        near.append(surface_accuracy_m(points, obj.copy().apply_transform(poses[f])) <= within_m)
+    return float(np.mean(np.concatenate(near)))
+
+
+__all__ = ["score_run", "object_completeness", "JourneyScoreError"]

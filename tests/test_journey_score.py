@@ -56,3 +56,27 @@ def test_exact_assets_have_zero_surface_accuracy(tmp_path) -> None:
     assert scores["object_rotation_err_deg"] < 1e-6 and scores["object_translation_err_mm"] < 1e-6
     assert scores["canonical_origin_offset_mm"] < 1e-6
     assert scores["object_surface_accuracy_mm_median"] < 1e-3 and scores["surface_accuracy_mm_median"] < 1e-3
+    assert scores["object_completeness_5mm"] > 0.99
+
+
+def test_a_fragment_of_the_object_scores_low_completeness(tmp_path) -> None:
+    """Half the true mesh at the true poses: Surface Accuracy (from the prediction) stays ~0, the
+    completeness (from the truth) falls to about a half."""
+    store = CaptureStore(tmp_path / "captures")
+    truth = write_synthetic_capture(store, SynthConfig(views=3, frames=4, size=32, seed=4, hands=0, supersample=1), "t")
+    gt = truth.group["gt"]
+    poses = align_to_first_frame(np.asarray(gt["object_to_world"][:], np.float64))
+    R0 = np.asarray(gt["object_to_world"][0], np.float64)[:3, :3]
+    vertices = np.asarray(gt["object_mesh/vertices"][:], np.float64)
+    faces = np.asarray(gt["object_mesh/faces"][:])
+    half = faces[vertices[faces].mean(axis=1)[:, 0] > np.median(vertices[:, 0])]
+    run = AssetStore(tmp_path / "assets").create_run("t")
+    with run.write_stage("hopg") as group:
+        group.create_array("object_to_world", data=poses)
+    with run.write_stage("export") as group:
+        mesh = group.create_group("object_mesh")
+        mesh.create_array("vertices", data=vertices @ R0.T)
+        mesh.create_array("faces", data=half)
+    scores = score_run(run, truth, truth, frame_stride=1, samples=500)
+    assert scores["object_surface_accuracy_mm_median"] < 1e-3
+    assert 0.3 < scores["object_completeness_5mm"] < 0.7
