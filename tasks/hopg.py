@@ -92,6 +92,11 @@ class HopgProfile:
     hand_vertex_anchors: bool = False
     tsdf_voxel_m: float = 0.002
     tsdf_frame_stride: int = 3
+    max_object_splats: int | None = 3000
+    """A tracking cloud with more points is thinned (voxel averages) to this many object splats:
+    its size follows the object's area and the depth coverage (1.1k then 4.8k points on the journey
+    box once lone stereo pixels were fused), and every splat costs every render. The GT stand-in
+    samples 3000. None: all of them."""
     backend: str = "auto"
     antialias: bool = True
     """Low-pass compensation of sub-pixel surfels (``FitConfig.antialias``)."""
@@ -168,7 +173,7 @@ PROFILES = {
     "paper": HopgProfile("paper", steps=30000, views_per_frame=17, max_size=None, lr_final_factor=0.01,
                          pose_warmup_steps=1000, prune_every=1000, background_splats=4000, collision_every=15000,
                          collision_iterations=1000, collision_self=True, checkpoint_every=1000, hand_vertex_anchors=True, hand_face_stride=1,
-                         tsdf_voxel_m=0.001, tsdf_frame_stride=1),
+                         tsdf_voxel_m=0.001, tsdf_frame_stride=1, max_object_splats=None),
 }
 
 
@@ -246,7 +251,8 @@ def run_hopg(capture: str | Capture, assets: AssetStore, captures: CaptureStore 
         host_run = target_run if target_run.has_stage(HOST_STAGE) else _latest_run_with(assets, cid, HOST_STAGE)
         where = f"capture {cid!r} run {target_run.run_id!r}"
         inputs = inputs_from_run(capture, target_run.read_stage(TRACK_STAGE),
-                                 host_run.read_stage(HOST_STAGE) if host_run else None, where, prof.max_size)
+                                 host_run.read_stage(HOST_STAGE) if host_run else None, where, prof.max_size,
+                                 max_points=prof.max_object_splats)
     options = {"fit_state": FIT_STATE_VERSION, "weights": asdict(weights or LossWeights()), "appearance": appearance,
                "collisions": collisions, "source_attrs": inputs.source_attrs, "track_run": target_run.run_id if target_run else None}
     if arap != "tet":  # only then: the hashes of existing (tet) jobs stay valid

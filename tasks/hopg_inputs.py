@@ -21,12 +21,13 @@ import cv2
 import numpy as np
 import trimesh
 import zarr
+from scipy.spatial import cKDTree
 
 from models.hopg.hands import SIDES, HandParameters
 from models.hopg.scene import DISPLAY_GAMMA
 from storage.capture_store import Capture
+from tasks.fusion import voxel_average
 from tasks.gt_predictions import perturb_hand, random_rotation_vectors
-
 
 
 class HopgInputError(ValueError):
@@ -179,11 +180,31 @@ def inputs_from_gt_noise(capture: Capture, noise: GtNoise = GtNoise(), max_size:
                       (np.asarray(mesh.vertices), np.asarray(mesh.faces)), [], "gt_noise", {"noise": noise.to_attrs()})
 
 
+def thin_cloud(points: np.ndarray, normals: np.ndarray, colours: np.ndarray,
+               max_points: int | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At most ``max_points`` voxel averages of a surface cloud (points, unit normals, colours [N, 3]):
+    the voxel starts where a surface sample count falls to the target (spacing x sqrt(N / max)) and
+    grows by 10 % until it does. Clouds within the limit come back as they are."""
+    if max_points is None or len(points) <= max_points:
+        return points, normals, colours
+    spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+    voxel = max(spacing, 1e-6) * np.sqrt(len(points) / max_points)
+    while True:
+        thin, thin_normals, thin_colours = voxel_average(points, voxel, normals, colours)
+        if len(thin) <= max_points:
+            break
+        voxel *= 1.1
+    thin_normals /= np.maximum(np.linalg.norm(thin_normals, axis=1, keepdims=True), 1e-12)
+    return thin, thin_normals, thin_colours
+
+
 def inputs_from_run(capture: Capture, track: zarr.Group, host: zarr.Group | None, where: str,
-                    max_size: int | None = None, min_visible: float = 0.0) -> HopgInputs:
+                    max_size: int | None = None, min_visible: float = 0.0,
+                    max_points: int | None = None) -> HopgInputs:
     """Inputs from the tracking stage's ``track/`` and HOST's ``host/`` (``where`` names them in errors).
 
-    A hand is present in a frame when HOST saw it in more than ``min_visible`` of the views.
+    A hand is present in a frame when HOST saw it in more than ``min_visible`` of the views. The
+    canonical cloud is thinned to ``max_points`` (``thin_cloud``) when it has more.
     The TSDF mesh is the collision reference when it is closed; otherwise collisions are off and
     ``notes`` says why.
     """
@@ -225,10 +246,11 @@ def inputs_from_run(capture: Capture, track: zarr.Group, host: zarr.Group | None
             if shown.any():
                 hands[side] = HandParameters(pose[:, h], trans[:, h], betas[shown, h].mean(0))
                 present[side] = shown
-    colours = np.clip(np.asarray(track["canonical/colours"][:], np.float64), 0, 1) ** DISPLAY_GAMMA
-    return HopgInputs(images, K, w2c, poses, points, np.asarray(track["canonical/normals"][:], np.float64), colours,
-                      hands, present, mesh, notes, "track", {})
+    points, normals, colours = thin_cloud(points, np.asarray(track["canonical/normals"][:], np.float64),
+                                          np.clip(np.asarray(track["canonical/colours"][:], np.float64), 0, 1), max_points)
+    return HopgInputs(images, K, w2c, poses, points, normals, colours ** DISPLAY_GAMMA, hands, present, mesh, notes,
+                      "track", {})
 
 
 __all__ = ["HopgInputs", "HopgInputError", "GtNoise", "load_frames", "project_colours", "gt_hands",
-           "inputs_from_gt_noise", "inputs_from_run"]
+           "inputs_from_gt_noise", "inputs_from_run", "thin_cloud"]

@@ -41,7 +41,11 @@ class IcpConfig:
     isolation_threshold: the weakest direction is also unconstrained when its eigenvalue is below
     this share of the second weakest (one direction far weaker than all others: a symmetry axis);
     min_points: frames with fewer object points are skipped; max_depth_jump_m: neighbours further apart in depth give no
-    normal; recentre: re-anchor the model origin to the absolute translations; velocity_translation:
+    normal; lone_points: also keep masked pixels without four continuous neighbours (unless a neighbour
+    is a depth jump away: a flying pixel), their normal the direction to the camera (the model's normals come from MLS on the fused surface, so a point's
+    own normal only orients it): HOST's depth after the stereo filter is speckled, and the grid test
+    alone kept 10k of its 45k object pixels on the journey capture, leaving the fused cloud a
+    fifth of the object; recentre: re-anchor the model origin to the absolute translations; velocity_translation:
     start ICP at the constant-velocity extrapolation of the last two refined translations (when both
     were accepted) instead of the PGO translation; velocity_rotation: then also try ICP from the
     constant-velocity extrapolation of the whole pose and keep the better registration (fitness,
@@ -64,6 +68,7 @@ class IcpConfig:
     isolation_threshold: float = 0.3
     min_points: int = 100
     max_depth_jump_m: float = 0.01
+    lone_points: bool = True
     recentre: bool = True
     velocity_translation: bool = True
     velocity_rotation: bool = True
@@ -89,9 +94,22 @@ def camera_rays(cameras: DepthCameras) -> np.ndarray:
                     ).reshape(cameras.n_views, h, w, 3)
 
 
+def depth_edges(depth: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
+    """[V, h, w] bool: pixels with a valid 4-neighbour more than ``jump`` away in depth (where
+    depth maps blend foreground and background: flying pixels)."""
+    h, w = depth.shape[1:]
+    d = np.pad(depth, ((0, 0), (1, 1), (1, 1)))
+    v = np.pad(valid, ((0, 0), (1, 1), (1, 1)))
+    edge = np.zeros(depth.shape, bool)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        edge |= v[:, dy:dy + h, dx:dx + w] & (np.abs(d[:, dy:dy + h, dx:dx + w] - depth) > jump)
+    return edge
+
+
 def unproject(obs: FrameObservation, cameras: DepthCameras, rays: np.ndarray, config: IcpConfig) -> FramePoints:
     """Object-masked depth of all views -> world points with normals (central differences on the
-    depth grid, where all four neighbours are valid and continuous) and colours. All views at once."""
+    depth grid where all four neighbours are valid and continuous; with ``lone_points`` the other
+    masked pixels too, facing their camera) and colours. All views at once."""
     depth = obs.depth.astype(np.float64)  # [V, h, w]
     valid = (obs.mask_prob >= config.mask_threshold) & (depth > 0)
     ok = np.zeros_like(valid)
@@ -102,12 +120,16 @@ def unproject(obs: FrameObservation, cameras: DepthCameras, rays: np.ndarray, co
     ok[c] = (valid[c] & valid[up] & valid[down] & valid[left] & valid[right]
              & (np.abs(depth[down] - depth[up]) < jump) & (np.abs(depth[right] - depth[left]) < jump))
     vs, ys, xs = np.nonzero(ok)
-    if len(vs) == 0:
+    lone = (np.nonzero(valid & ~ok & ~depth_edges(depth, valid, jump)) if config.lone_points
+            else (np.zeros(0, np.int64),) * 3)
+    if len(vs) + len(lone[0]) == 0:
         empty = np.zeros((0, 3))
         return FramePoints(empty, empty, empty)
     X = rays * depth[..., None]  # camera frame [V, h, w, 3]
-    p = X[vs, ys, xs]
     n = np.cross(X[vs, ys, xs + 1] - X[vs, ys, xs - 1], X[vs, ys + 1, xs] - X[vs, ys - 1, xs])
+    vs, ys, xs = (np.concatenate([a, b]) for a, b in zip((vs, ys, xs), lone))
+    p = X[vs, ys, xs]
+    n = np.concatenate([n, -p[len(n):]])  # lone points face their camera
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     n[np.sum(n * p, axis=1) > 0] *= -1  # face the camera
     R = cameras.world_to_cam[vs, :3, :3]

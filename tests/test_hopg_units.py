@@ -317,3 +317,25 @@ def test_error_by_region_splits_the_error_by_class_and_keeps_boundaries_apart() 
     assert sum(r["pixel_share"] for r in out.values()) == pytest.approx(1.0)
     # Object pixels away from every boundary: rows/cols 6-13 (64), less the 6 x 3 beside the hand.
     assert out["object"]["pixel_share"] == pytest.approx(46 / 400)
+
+
+def test_a_large_tracking_cloud_is_thinned_evenly_to_the_splat_budget() -> None:
+    """20k points on a 5 cm sphere -> at most 3000 voxel averages that still cover the whole sphere
+    (no hole wider than a few voxels), stay on it, and keep unit outward normals; small clouds pass."""
+    from scipy.spatial import cKDTree
+
+    from tasks.hopg_inputs import thin_cloud
+
+    rng = np.random.default_rng(0)
+    normals = rng.normal(size=(20000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points, colours = 0.05 * normals, rng.uniform(size=(20000, 3))
+    thin, thin_normals, thin_colours = thin_cloud(points, normals, colours, 3000)
+    assert 1500 <= len(thin) <= 3000 and thin_colours.shape == (len(thin), 3)
+    assert np.abs(np.linalg.norm(thin, axis=1) - 0.05).max() < 0.002  # averages of a small patch
+    assert np.allclose(np.linalg.norm(thin_normals, axis=1), 1.0)
+    assert np.all(np.sum(thin_normals * thin, axis=1) > 0)
+    spacing = np.sqrt(4 * np.pi * 0.05 ** 2 / len(thin))
+    assert cKDTree(thin).query(points)[0].max() < 2 * spacing
+    small = (points[:100], normals[:100], colours[:100])
+    assert all(a is b for a, b in zip(thin_cloud(*small, 3000), small))

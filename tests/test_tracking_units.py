@@ -78,13 +78,33 @@ def test_unprojection_honours_lens_distortion() -> None:
     cams = DepthCameras(K, dist, w2c[None], 48, 64)
     depth = np.full((1, 48, 64), 0.6, np.float32)
     obs = FrameObservation(np.ones((1, 48, 64), np.float32), depth)
-    points = unproject(obs, cams, camera_rays(cams), IcpConfig()).points
+    points = unproject(obs, cams, camera_rays(cams), IcpConfig(lone_points=False)).points
     cam = points + w2c[:3, 3]
     pix = cv2.projectPoints(cam, np.zeros(3), np.zeros(3), K[0], dist[0])[0][:, 0]
     expected = np.stack(np.meshgrid(np.arange(1, 63), np.arange(1, 47)), -1).reshape(-1, 2)
-    assert len(points) == len(expected)
+    assert len(points) == len(expected)  # the border has no four neighbours
     assert np.abs(pix - expected).max() < 1e-3
     assert np.allclose(cam[:, 2], 0.6)
+
+
+def test_speckled_depth_keeps_every_masked_pixel_facing_its_camera() -> None:
+    """The stereo filter leaves HOST's depth speckled: lone pixels are kept (the grid test alone
+    would drop them all), at their true positions, with normals towards the camera."""
+    K = np.array([[[90.0, 0, 31.5], [0, 90.0, 23.5], [0, 0, 1]]])
+    w2c = np.eye(4)
+    w2c[:3, 3] = [0.01, -0.02, 0.05]
+    cams = DepthCameras(K, np.zeros((1, 5)), w2c[None], 48, 64)
+    ys, xs = np.mgrid[:48, :64]
+    depth = np.where((ys + xs) % 2 == 0, 0.6, 0.0).astype(np.float32)[None]  # a checkerboard of holes
+    obs = FrameObservation(np.ones((1, 48, 64), np.float32), depth)
+    assert len(unproject(obs, cams, camera_rays(cams), IcpConfig(lone_points=False)).points) == 0
+    frame = unproject(obs, cams, camera_rays(cams), IcpConfig())
+    assert len(frame.points) == int((depth > 0).sum())
+    cam = frame.points + w2c[:3, 3]
+    assert np.allclose(cam[:, 2], 0.6)
+    centre = -w2c[:3, 3]
+    assert np.all(np.sum(frame.normals * (centre - frame.points), axis=1) > 0)
+    assert np.allclose(np.linalg.norm(frame.normals, axis=1), 1.0)
 
 
 def test_degenerate_rotation_is_left_to_the_initial_pose() -> None:
@@ -159,3 +179,15 @@ def test_confidences_weight_and_silence_predictions(trajectory: np.ndarray) -> N
     result = optimise_pose_graph(windows)
     assert np.median(trajectory_errors(result.object_to_world, trajectory, "fit")["rotation_deg"]) < 2.0
     assert np.linalg.norm(result.object_to_world[30, :3, 3] - trajectory[30, :3, 3]) < 0.01
+
+
+def test_lone_pixels_at_a_depth_edge_are_dropped() -> None:
+    """A pixel whose neighbour is a depth jump away may blend two surfaces: it is not kept alone."""
+    K = np.array([[[90.0, 0, 31.5], [0, 90.0, 23.5], [0, 0, 1]]])
+    cams = DepthCameras(K, np.zeros((1, 5)), np.eye(4)[None], 48, 64)
+    depth = np.zeros((1, 48, 64), np.float32)
+    depth[0, 10, 10], depth[0, 10, 11] = 0.6, 0.7  # two lone pixels 10 cm apart
+    depth[0, 30, 30] = 0.6  # a lone pixel with no neighbour
+    obs = FrameObservation(np.ones((1, 48, 64), np.float32), depth)
+    frame = unproject(obs, cams, camera_rays(cams), IcpConfig())
+    assert len(frame.points) == 1 and np.allclose(frame.points[0, 2], 0.6)
