@@ -48,9 +48,15 @@ class QualityThresholds(BaseModel):
         "gives 26 dB, the baseline colour model 22.5 dB; a misaligned or diverged fit drops below 20 dB.")
     min_mask_iou: float = Field(
         0.7, description="IoU of the exported object mesh's silhouette, posed by HOPG, with HOST's object "
-        "masks over every view and frame, outside the fitted hands (recomputed by the gate from the run's "
-        "host/, hopg/ and export/; skipped without host/): below 0.7 the fit and the segmentation disagree "
-        "on where the object is.")
+        "masks over every view and frame, outside the pixels HOST calls hand (recomputed by the gate from "
+        "the run's host/, hopg/ and export/; skipped without host/): below 0.7 the fit and the segmentation "
+        "disagree on where the object is.")
+    min_hand_mask_iou: float = Field(
+        0.6, description="IoU of the fitted hands' silhouettes with the pixels HOST calls hand (left and "
+        "right together), over every view and every other frame (skipped without HOST's class maps). HOST's "
+        "merged hand masks are good (0.88-0.89 against the truth on the journey captures) where its hand "
+        "parameters are not: hands fitted ~9-10 cm off score 0.37-0.38, hands 3-7 mm off 0.76-0.91 "
+        "(against the true masks, GT + noise batch).")
     max_penetration_mm: float = Field(
         2.0, description="Deepest hand vertex inside the object. The offline collision phase leaves "
         "< 1 mm (0.49 on the cpu run); without it the cpu run reaches 13 mm.")

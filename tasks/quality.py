@@ -8,9 +8,10 @@ one) and checks, in this order, so the first failure is the most basic one:
 2. finiteness: no NaN/inf in the key arrays (poses, hand parameters and vertices, mesh vertices,
    Gaussian fields); the failing array is named;
 3. self-consistency, usable on real captures: held-out-view PSNR (recomputed here from the stored
-   renders and the captured images), the object mesh's silhouette vs HOST's masks (IoU, with host/), hand-object
-   penetration, temporal jitter of object poses and hands (recomputed from the arrays), ICP fitness
-   and rejected frames (with ``track/``), a non-empty object mesh;
+   renders and the captured images), the object mesh's and the fitted hands' silhouettes vs HOST's
+   masks (IoUs, with host/), hand-object penetration, temporal jitter of object poses and hands
+   (recomputed from the arrays), ICP fitness and rejected frames (with ``track/``), a non-empty
+   object mesh;
 4. accuracy against ``gt/`` (synthetic captures only): object rotation/translation error, hand MPVPE,
    Surface Accuracy and held-out albedo PSNR, as recorded by the HOPG job (which knows the frames'
    gauge and the hand model the capture was rendered with).
@@ -231,6 +232,33 @@ def object_mask_iou(hopg: zarr.Group, export: zarr.Group, host: zarr.Group) -> f
     return inter / union if union else None
 
 
+def hand_mask_iou(hopg: zarr.Group, host: zarr.Group, frame_stride: int = 2) -> float | None:
+    """IoU of the fitted hands' silhouettes (both hands, where present) with the pixels HOST calls
+    hand (``host_hand_pixels``), over every view and every ``frame_stride``-th frame. HOST's hand
+    parameters can be far off while its hand masks are right, and a fit started from them stays off
+    without the held-out PSNR or the jitter noticing; the masks notice. None without HOST's class
+    maps or without a fitted hand."""
+    if "seg_prob" not in host:
+        return None
+    hands = [(np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
+              np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
+    K, dist, w2c = (np.asarray(host[k][:], np.float64) for k in ("K", "dist", "world_to_cam"))
+    n_frames, n_views, _, h, w = host["seg_prob"].shape
+    rays = [world_pixel_rays(K[v], dist[v], w2c[v], (w, h)) for v in range(n_views)]
+    inter = union = 0
+    for f in range(0, n_frames, frame_stride):
+        shown = [(v[f], fc) for v, fc, present in hands if f < len(present) and present[f]]
+        if not shown:
+            continue
+        scene = _scene(*shown)
+        seen = host_hand_pixels(host, f)
+        for v, (origin, directions) in enumerate(rays):
+            fitted = covered(scene, origin, directions)
+            inter += int((fitted & seen[v]).sum())
+            union += int((fitted | seen[v]).sum())
+    return inter / union if union else None
+
+
 def hand_sides(group: zarr.Group, key: str = "hands") -> list[str]:
     return sorted(group[key].group_keys()) if key in group else []
 
@@ -373,6 +401,12 @@ def self_checks(run: AssetRun, capture: Capture, hopg: zarr.Group, export: zarr.
         skipped["mask_iou"] = "no host/ masks or no object mesh in the run"
     else:
         checks.append(limit("mask_iou", "object silhouette vs HOST mask IoU", iou, t.min_mask_iou, ">="))
+    hand_iou = hand_mask_iou(hopg, run.read_stage(HOST_STAGE)) if run.has_stage(HOST_STAGE) else None
+    if hand_iou is None:
+        skipped["hand_mask_iou"] = "no HOST class maps or no fitted hand in the run"
+    else:
+        checks.append(limit("hand_mask_iou", "hand silhouettes vs HOST hand mask IoU", hand_iou,
+                            t.min_hand_mask_iou, ">="))
     penetration = job_metric(hopg, run, "max_penetration_mm")
     if penetration is None:
         skipped["max_penetration_mm"] = "no hands or no closed object mesh in the HOPG job"

@@ -58,7 +58,7 @@ def hand_vertices(n: int = F) -> np.ndarray:
 def make_run(root: Path, capture: Capture, *, poses: np.ndarray | None = None, vertices: np.ndarray | None = None,
              render_noise: float = 6.0, metrics: dict[str, Any] | None = None, mesh_vertices: int | None = None,
              track: dict[str, np.ndarray] | None = None, export_hash: str = "h1", means: np.ndarray | None = None,
-             stages: tuple[str, ...] = ("hopg", "export")) -> AssetRun:
+             stages: tuple[str, ...] = ("hopg", "export"), hand_faces: np.ndarray | None = None) -> AssetRun:
     """A run with the hopg/ (and export/, track/) layout; defaults are a good run."""
     run = AssetStore(root / "assets").create_run(capture.capture_id)
     poses = smooth_poses() if poses is None else poses
@@ -76,7 +76,7 @@ def make_run(root: Path, capture: Capture, *, poses: np.ndarray | None = None, v
             h.create_array("betas", data=np.zeros(10))
             h.create_array("present", data=np.ones(F, bool))
             h.create_array("vertices", data=vertices)
-            h.create_array("faces", data=np.array([[0, 1, 2]]))
+            h.create_array("faces", data=np.array([[0, 1, 2]]) if hand_faces is None else hand_faces)
             images = input_frames(capture, HELD_OUT, 0, F, (capture.width, capture.height)).astype(np.float64)
             noise = np.random.default_rng(1).normal(scale=render_noise, size=images.shape)
             r = g.create_array("heldout_renders", data=np.clip(images + noise, 0, 255).round().astype(np.uint8))
@@ -268,13 +268,8 @@ def test_quality_stage_commits_the_report_and_the_outcome(captures) -> None:
     assert attrs["thresholds"]["max_penetration_mm"] == 2.0
 
 
-def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: float = 0.04,
-                    hand_in_front: bool = False, class_maps: bool = True) -> None:
-    """A host/ stage whose object masks are the analytic silhouettes of a ball of ``radius`` at
-    ``poses`` (the runs' object mesh is an icosphere of 4 cm): a pixel is inside when its ray passes
-    within the radius of the centre. hand_in_front: HOST sees a hand over the upper half of every
-    silhouette (class maps say right hand there, and the object mask stops). class_maps: write
-    seg_prob (without it the gate leaves out the fitted hands' pixels instead)."""
+def _ball_silhouettes(capture: Capture, centres: np.ndarray, radius: float) -> np.ndarray:
+    """[F, V, H, W] f4: 1 where a pixel's ray passes within ``radius`` of the frame's centre (analytic)."""
     from tasks.quality import world_pixel_rays
 
     cams = capture.cameras
@@ -283,10 +278,31 @@ def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: 
     for v in range(len(K)):
         origin, d = world_pixel_rays(K[v], dist[v], w2c[v], (capture.width, capture.height))
         for f in range(F):
-            to_centre = poses[f, :3, 3] - origin
+            to_centre = centres[f] - origin
             miss = np.linalg.norm(to_centre - (d @ to_centre)[:, None] * d, axis=1)
             masks[f, v] = (miss < radius).reshape(capture.height, capture.width)
+    return masks
+
+
+HAND_RADIUS = 0.03
+
+
+def _add_host_masks(run: AssetRun, capture: Capture, poses: np.ndarray, radius: float = 0.04,
+                    hand_in_front: bool = False, class_maps: bool = True, hand_at: np.ndarray | None = None) -> None:
+    """A host/ stage whose object masks are the analytic silhouettes of a ball of ``radius`` at
+    ``poses`` (the runs' object mesh is an icosphere of 4 cm): a pixel is inside when its ray passes
+    within the radius of the centre. hand_in_front: HOST sees a hand over the upper half of every
+    silhouette (class maps say right hand there, and the object mask stops). class_maps: write
+    seg_prob (without it the gate leaves out the fitted hands' pixels instead). hand_at: [F, 3]
+    centres of a ball hand of ``HAND_RADIUS`` that HOST sees (class right hand)."""
+    cams = capture.cameras
+    K, dist, w2c = (np.asarray(getattr(cams, k), np.float64) for k in ("K", "dist", "world_to_cam"))
+    masks = _ball_silhouettes(capture, poses[:, :3, 3], radius)
     seg = np.stack([1 - masks, np.zeros_like(masks), np.zeros_like(masks), masks], axis=2)  # bg, left, right, object
+    if hand_at is not None:  # a ball hand HOST sees in front of everything
+        hand = _ball_silhouettes(capture, hand_at, HAND_RADIUS) > 0
+        masks[hand] = 0
+        seg = np.where(hand[:, :, None], np.array([0, 0, 1, 0], np.float32)[None, None, :, None, None], seg)
     if hand_in_front:
         rows = np.arange(capture.height)[:, None]
         for f, v in np.ndindex(F, len(K)):
@@ -319,3 +335,22 @@ def test_the_object_silhouette_must_agree_with_host_masks(captures) -> None:
         _add_host_masks(hidden, capture, smooth_poses(), hand_in_front=True)
         report = assess_run(hidden, capture, QualityThresholds())
         assert report.metrics["quality.mask_iou"] > 0.95 and "mask_iou" not in failing(report)
+
+
+def test_the_fitted_hands_must_cover_hosts_hand_pixels(captures) -> None:
+    """A ball hand (icosphere, 3 cm) fitted where HOST's class maps see it passes; fitted 5 cm off,
+    as HOST's hand parameters leave it on the journey captures, it fails by name."""
+    root, gt, real = captures
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=HAND_RADIUS)
+    centres = smooth_poses()[:, :3, 3] + np.array([0.0, 0.0, 0.08])
+    for capture in (gt, real):
+        fitted = (np.asarray(ball.vertices)[None] + centres[:, None]).astype(np.float32)
+        good = make_run(root, capture, vertices=fitted, hand_faces=np.asarray(ball.faces))
+        _add_host_masks(good, capture, smooth_poses(), hand_at=centres)
+        report = assess_run(good, capture, QualityThresholds())
+        assert report.metrics["quality.hand_mask_iou"] > 0.85 and "hand_mask_iou" not in failing(report)
+        off = make_run(root, capture, vertices=fitted + np.float32([0.05, 0.0, 0.0]), hand_faces=np.asarray(ball.faces))
+        _add_host_masks(off, capture, smooth_poses(), hand_at=centres)
+        report = assess_run(off, capture, QualityThresholds())
+        assert report.metrics["quality.hand_mask_iou"] < 0.3
+        assert re.search(r"hand silhouettes vs HOST hand mask IoU 0\.\d+ < 0\.60", failing(report)["hand_mask_iou"])
