@@ -95,14 +95,6 @@ def host_runs(home: Path, n: int, views: int, frames: int, size: int, first_seed
     return pairs
 
 
-def latest_host(assets, capture_id: str):
-    for cid, run_id in reversed(assets.list_runs(capture_id)):
-        run = assets.open_run(cid, run_id, mode="r")
-        if run.has_stage("host"):
-            return run.read_stage("host")
-    raise SystemExit(f"{capture_id}: no run with host/")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--captures", type=int, default=4)
@@ -118,6 +110,7 @@ def main() -> None:
     from storage.asset_store import AssetStore
     from storage.capture_store import CaptureStore
     from storage.settings import get_settings
+    from tasks.track import latest_host_run
 
     settings = get_settings()
     started = time.perf_counter()
@@ -126,7 +119,7 @@ def main() -> None:
     rows, ratios = [], []
     for user, synth in pairs:
         capture, truth = store.open(user), store.open(synth)
-        fig = track_both_ways(capture, latest_host(assets, user), truth)
+        fig = track_both_ways(capture, latest_host_run(assets, user).read_stage("host"), truth)
         off, on = fig[False], fig[True]
         ratio = on["complete_5"] / off["complete_5"] if off["complete_5"] > 0 else None
         if ratio is not None:

@@ -41,11 +41,11 @@ class IcpConfig:
     isolation_threshold: the weakest direction is also unconstrained when its eigenvalue is below
     this share of the second weakest (one direction far weaker than all others: a symmetry axis);
     min_points: frames with fewer object points are skipped; max_depth_jump_m: neighbours further apart in depth give no
-    normal; lone_points: also keep masked pixels without four continuous neighbours (unless a neighbour
-    is a depth jump away: a flying pixel), their normal the direction to the camera (the model's normals come from MLS on the fused surface, so a point's
-    own normal only orients it): HOST's depth after the stereo filter is speckled, and the grid test
-    alone kept 10k of its 45k object pixels on the journey capture, leaving the fused cloud a
-    fifth of the object; recentre: re-anchor the model origin to the absolute translations; velocity_translation:
+    normal; lone_points: also keep masked pixels without four continuous neighbours (unless a
+    neighbour is a depth jump away: a flying pixel), their normal the direction to the camera (the
+    model's normals come from MLS on the fused surface, so a point's own normal only orients it):
+    HOST's depth after the stereo filter is speckled, and the grid test alone kept 10k of its 45k
+    object pixels on the journey capture, leaving the fused cloud a fifth of the object; recentre: re-anchor the model origin to the absolute translations; velocity_translation:
     start ICP at the constant-velocity extrapolation of the last two refined translations (when both
     were accepted) instead of the PGO translation; velocity_rotation: then also try ICP from the
     constant-velocity extrapolation of the whole pose and keep the better registration (fitness,

@@ -191,6 +191,24 @@ def host_hand_pixels(host: zarr.Group, f: int) -> np.ndarray | None:
     return (seg.sum(axis=1) > 0.5).reshape(seg.shape[0], -1)
 
 
+def host_rays(host: zarr.Group, size: tuple[int, int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``world_pixel_rays`` of every view of host/'s cameras at ``size`` (w, h)."""
+    K, dist, w2c = (np.asarray(host[k][:], np.float64) for k in ("K", "dist", "world_to_cam"))
+    return [world_pixel_rays(K[v], dist[v], w2c[v], size) for v in range(len(K))]
+
+
+def fitted_hands(hopg: zarr.Group) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per fitted hand: (vertices [F, V, 3], faces, present [F])."""
+    return [(np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
+             np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
+
+
+def hands_scene(hands: list[tuple[np.ndarray, np.ndarray, np.ndarray]], f: int):
+    """A RaycastingScene of the hands present in frame f, or None when none is."""
+    shown = [(v[f], faces) for v, faces, present in hands if f < len(present) and present[f]]
+    return _scene(*shown) if shown else None
+
+
 def object_mask_iou(hopg: zarr.Group, export: zarr.Group, host: zarr.Group) -> float | None:
     """IoU of the exported object mesh's silhouette, posed by HOPG's object poses, with HOST's object
     masks (probability > 0.5), in every view and frame, outside the hands: HOST's object mask stops
@@ -199,31 +217,27 @@ def object_mask_iou(hopg: zarr.Group, export: zarr.Group, host: zarr.Group) -> f
     without class maps falls back to the fitted hands' silhouettes, which are a poorer stand-in: on
     the journey capture, whose fitted hands are ~9 cm off, the GT mesh at GT poses scored 0.62
     against the GT masks with the fitted hands left out and 0.88 with HOST's hand pixels, and
-    leaving out both lost the pixels the misplaced hands cover. Silhouettes are ray cast per pixel centre (open3d), the rays taken into the object's
-    canonical frame so its scene is built once. Needs no ground truth, only the run's arrays: a
-    misplaced object or a mesh that is not the object's shape shows as a low IoU. None without a mesh."""
+    leaving out both lost the pixels the misplaced hands cover. Silhouettes are ray cast per pixel
+    centre (open3d), the rays taken into the object's canonical frame so its scene is built once.
+    Needs no ground truth, only the run's arrays: a misplaced object or a mesh that is not the
+    object's shape shows as a low IoU. None without a mesh."""
     vertices = np.asarray(export["object_mesh/vertices"][:], np.float64)
     faces = np.asarray(export["object_mesh/faces"][:], np.int64)
     if len(vertices) == 0 or len(faces) == 0:
         return None
     poses = np.asarray(hopg["object_to_world"][:], np.float64)
     probs = host["object_mask_prob"]
-    K, dist, w2c = (np.asarray(host[k][:], np.float64) for k in ("K", "dist", "world_to_cam"))
     n_frames, n_views, h, w = probs.shape
-    rays = [world_pixel_rays(K[v], dist[v], w2c[v], (w, h)) for v in range(n_views)]
+    rays = host_rays(host, (w, h))
     obj = _scene((vertices, faces))
-    hands = [] if "seg_prob" in host else [
-        (np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
-         np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
+    hands = [] if "seg_prob" in host else fitted_hands(hopg)
     inter = union = 0
     for f in range(min(n_frames, len(poses))):
         R, t = poses[f, :3, :3], poses[f, :3, 3]
         masks = np.asarray(probs[f]).reshape(n_views, -1) > 0.5
         left_out = host_hand_pixels(host, f)
-        shown = [(v[f], fc) for v, fc, present in hands if present[f]]
-        if left_out is None and shown:
-            hand_scene = _scene(*shown)
-            left_out = np.stack([covered(hand_scene, origin, directions) for origin, directions in rays])
+        if left_out is None and (scene := hands_scene(hands, f)) is not None:
+            left_out = np.stack([covered(scene, origin, directions) for origin, directions in rays])
         for v, (origin, directions) in enumerate(rays):
             silhouette = covered(obj, R.T @ (origin - t), directions @ R)  # canonical frame: R^T (x - t)
             keep = ~left_out[v] if left_out is not None else np.ones_like(silhouette)
@@ -240,17 +254,14 @@ def hand_mask_iou(hopg: zarr.Group, host: zarr.Group, frame_stride: int = 2) -> 
     maps or without a fitted hand."""
     if "seg_prob" not in host:
         return None
-    hands = [(np.asarray(hopg[f"hands/{s}/vertices"][:], np.float64), np.asarray(hopg[f"hands/{s}/faces"][:], np.int64),
-              np.asarray(hopg[f"hands/{s}/present"][:], bool)) for s in hand_sides(hopg)]
-    K, dist, w2c = (np.asarray(host[k][:], np.float64) for k in ("K", "dist", "world_to_cam"))
-    n_frames, n_views, _, h, w = host["seg_prob"].shape
-    rays = [world_pixel_rays(K[v], dist[v], w2c[v], (w, h)) for v in range(n_views)]
+    hands = fitted_hands(hopg)
+    n_frames, _, _, h, w = host["seg_prob"].shape
+    rays = host_rays(host, (w, h))
     inter = union = 0
     for f in range(0, n_frames, frame_stride):
-        shown = [(v[f], fc) for v, fc, present in hands if f < len(present) and present[f]]
-        if not shown:
+        scene = hands_scene(hands, f)
+        if scene is None:
             continue
-        scene = _scene(*shown)
         seen = host_hand_pixels(host, f)
         for v, (origin, directions) in enumerate(rays):
             fitted = covered(scene, origin, directions)
@@ -396,12 +407,13 @@ def self_checks(run: AssetRun, capture: Capture, hopg: zarr.Group, export: zarr.
         skipped["heldout_psnr_db"] = "the HOPG job held out no views"
     else:
         checks.append(limit("heldout_psnr_db", "held-out PSNR", psnr, t.min_heldout_psnr_db, ">=", " dB"))
-    iou = object_mask_iou(hopg, export, run.read_stage(HOST_STAGE)) if run.has_stage(HOST_STAGE) else None
+    host = run.read_stage(HOST_STAGE) if run.has_stage(HOST_STAGE) else None
+    iou = object_mask_iou(hopg, export, host) if host is not None else None
     if iou is None:
         skipped["mask_iou"] = "no host/ masks or no object mesh in the run"
     else:
         checks.append(limit("mask_iou", "object silhouette vs HOST mask IoU", iou, t.min_mask_iou, ">="))
-    hand_iou = hand_mask_iou(hopg, run.read_stage(HOST_STAGE)) if run.has_stage(HOST_STAGE) else None
+    hand_iou = hand_mask_iou(hopg, host) if host is not None else None
     if hand_iou is None:
         skipped["hand_mask_iou"] = "no HOST class maps or no fitted hand in the run"
     else:
